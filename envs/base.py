@@ -1,0 +1,191 @@
+"""Shared machinery of the MJX environments: physics options, stepping, training wrappers.
+
+Every environment subclasses `MjxEnv`, which implements Brax's `brax.envs.base.Env` interface on
+top of `mujoco.mjx`, so it works under `jax.jit`, `jax.vmap` and `lax.scan` and is accepted by
+Brax's wrappers and `brax.training` agents unchanged.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from brax.envs.base import Env, State, Wrapper
+from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
+from mujoco import mjx
+
+PHYSICS = ("faithful", "fast")
+
+
+def gymnasium_asset(filename: str) -> str:
+    """Path of a MuJoCo model shipped by the installed `gymnasium` package.
+
+    The XML is read from Gymnasium's own assets so that the models stay identical to the
+    reference environments (and are not copied into this repository).
+    """
+    try:
+        import gymnasium
+    except ImportError as e:  # pragma: no cover - gymnasium is a dependency
+        raise ImportError("the MuJoCo environments need `gymnasium[mujoco]` installed") from e
+    path = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets", filename)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"gymnasium asset {filename!r} not found at {path}")
+    return path
+
+
+def apply_physics(mj_model: mujoco.MjModel, physics: str) -> mujoco.MjModel:
+    """Sets the solver options of a physics mode on `mj_model` (in place) and returns it.
+
+    `faithful` keeps the model's own options (Gymnasium's, so the dynamics match Gymnasium up to
+    float32). `fast` trades fidelity for speed: a single Newton iteration with a short line
+    search, which on the locomotion models converges to nearly the same contact forces because
+    the previous step's solution is close (measured in benchmarks/RESULTS.md).
+    """
+    if physics not in PHYSICS:
+        raise ValueError(f"unknown physics {physics!r}; valid: {', '.join(PHYSICS)}")
+    if physics == "fast":
+        mj_model.opt.iterations = 1
+        mj_model.opt.ls_iterations = 4
+    return mj_model
+
+
+class MjxEnv(Env):
+    """Base class: an MJX model stepped `frame_skip` times per environment step.
+
+    Subclasses implement `reset`, `step`, `reward_fn` and `termination_fn`; they use
+    `_init_data` to build a physics state from (qpos, qvel) and `_physics_step` to advance it.
+    """
+
+    def __init__(self, mj_model: mujoco.MjModel, frame_skip: int, physics: str = "faithful"):
+        self._mj_model = apply_physics(mj_model, physics)
+        self._mjx_model = mjx.put_model(self._mj_model)
+        self._frame_skip = int(frame_skip)
+        self.physics = physics
+
+    # --- Brax Env interface -------------------------------------------------------------
+    @property
+    def observation_size(self) -> int:
+        obs = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs
+        return int(obs.shape[-1])
+
+    @property
+    def action_size(self) -> int:
+        return int(self._mj_model.nu)
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    # --- physics --------------------------------------------------------------------------
+    @property
+    def mj_model(self) -> mujoco.MjModel:
+        return self._mj_model
+
+    @property
+    def mjx_model(self) -> mjx.Model:
+        return self._mjx_model
+
+    @property
+    def sys(self) -> mjx.Model:
+        """The MJX model, under the name Brax's code uses."""
+        return self._mjx_model
+
+    @property
+    def dt(self) -> float:
+        """Seconds per environment step."""
+        return float(self._mj_model.opt.timestep) * self._frame_skip
+
+    @property
+    def frame_skip(self) -> int:
+        return self._frame_skip
+
+    def _init_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+        """Physics state with the given generalised positions and velocities."""
+        data = mjx.make_data(self._mjx_model)
+        data = data.replace(qpos=qpos, qvel=qvel)
+        return mjx.forward(self._mjx_model, data)
+
+    def _physics_step(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+        """Advances `frame_skip` physics steps holding the control fixed."""
+        data = data.replace(ctrl=ctrl)
+
+        def body(d, _):
+            return mjx.step(self._mjx_model, d), None
+
+        data, _ = jax.lax.scan(body, data, None, length=self._frame_skip)
+        return data
+
+    # --- observation-space functions for models and planners --------------------------------
+    def reward_fn(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+    def termination_fn(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+
+class ResampleAutoReset(Wrapper):
+    """Auto-reset that draws a fresh random initial state for every new episode.
+
+    Brax's `AutoResetWrapper` restores one fixed initial state per environment; MBPO and SAC need
+    i.i.d. initial states. Expects a batched (vmapped, episode-wrapped) environment. The key for
+    each reset is carried in `state.info["reset_rng"]`.
+
+    After `step`, for environments whose episode ended: `state.obs` and the physics state are those
+    of the new episode, `state.done` is 1, `state.reward` is the reward of the final step,
+    `state.info["truncation"]` tells a time limit from a termination, and
+    `state.info["final_obs"]` holds the observation the final step actually reached.
+    """
+
+    # info entries that describe the step just taken, so they survive the reset
+    _KEEP = frozenset({"truncation", "episode_done", "episode_metrics", "reset_rng"})
+
+    def reset(self, rng: jax.Array) -> State:
+        if rng.ndim != 2:
+            raise ValueError("ResampleAutoReset expects a batch of keys [num_envs, 2]")
+        keys = jax.vmap(lambda k: jax.random.split(k, 2))(rng)
+        state = self.env.reset(keys[:, 0])
+        state.info["reset_rng"] = keys[:, 1]
+        state.info["final_obs"] = state.obs
+        return state
+
+    def step(self, state: State, action: jax.Array) -> State:
+        state = self.env.step(state, action)
+        keys = jax.vmap(lambda k: jax.random.split(k, 2))(state.info["reset_rng"])
+        fresh = self.env.reset(keys[:, 0])
+        done = state.done.astype(bool)
+
+        def where_done(new: Any, old: Any) -> Any:
+            d = jnp.reshape(done, done.shape + (1,) * (jnp.ndim(old) - done.ndim))
+            return jnp.where(d, new, old)
+
+        info = dict(state.info)
+        for name, value in fresh.info.items():
+            if name not in self._KEEP and name in info:
+                info[name] = jax.tree.map(where_done, value, info[name])
+        info["final_obs"] = state.obs
+        info["reset_rng"] = keys[:, 1]
+        return state.replace(
+            pipeline_state=jax.tree.map(where_done, fresh.pipeline_state, state.pipeline_state),
+            obs=where_done(fresh.obs, state.obs),
+            info=info,
+        )
+
+
+def wrap_for_training(env: Env, episode_length: int = 1000) -> Env:
+    """Batched training wrapper: time limit, vmap, and resampling auto-reset.
+
+    Args:
+        env: an unbatched environment from `envs.make`.
+        episode_length: steps before truncation.
+
+    Returns:
+        An environment whose `reset` takes keys [num_envs, 2] and whose `step` takes actions
+        [num_envs, action_size]; see `ResampleAutoReset` for the episode-end conventions.
+    """
+    if episode_length <= 0:
+        raise ValueError(f"episode_length must be positive, got {episode_length}")
+    return ResampleAutoReset(VmapWrapper(EpisodeWrapper(env, episode_length, action_repeat=1)))
+

@@ -1,0 +1,3 @@
+"""mbpo-jax: Model-Based Policy Optimization end to end in JAX."""
+
+__version__ = "0.1.0"
