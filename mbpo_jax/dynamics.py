@@ -1,0 +1,722 @@
+"""Probabilistic deep-ensemble dynamics model (PETS / MBPO), trained to convergence inside jit.
+
+An ensemble of M MLPs predicts a Gaussian over the normalised targets [next_obs - obs, reward]
+from the normalised inputs [obs, action] (papers/001, section II-A "Dynamics model" and
+"Deep Ensembles"; Chua et al. 2018, PETS, section 4; Janner et al. 2019, MBPO, appendix C).
+Member parameters are stacked on a leading [M] axis: init, apply, gradients and optimiser
+updates are `vmap`ped over members, never a Python loop.
+
+Loss (per member, on normalised targets y with prediction mean mu and log-variance s), MBPO's
+form of the Gaussian negative log-likelihood:
+
+    L = mean_{n,d} [(mu - y)^2 exp(-s) + s]                      (= 2 NLL - log 2 pi)
+        + 0.01 * (sum max_logvar - sum min_logvar)                 (PETS appendix A.1)
+        + sum_l wd_l * ||W_l||^2 / 2                               (MBPO per-layer decay)
+
+with the log-variance soft-bounded by learnable limits (PETS appendix A.1):
+
+    s = max_logvar - softplus(max_logvar - s_raw);  s = min_logvar + softplus(s - min_logvar).
+
+The deterministic variant (`probabilistic=False`; Nagabandi et al. 2018, eq. 3, the OHOB paper)
+regresses the normalised targets by mean-squared error and has no log-variance head.
+
+`fit` trains on a `ReplayBuffer` whose size is traced: random holdout split (ratio, cap), input
+and target normalisers refit on the training split, shuffled minibatch epochs with one
+permutation per member (optionally over a per-member bootstrap resample), per-member early
+stopping on the holdout MSE with a best snapshot per member, and an epoch cap, all in
+`lax.while_loop`s whose trip counts depend on the traced size, so the cost grows with the data
+and the program never changes. Elites are the `num_elites` members with the lowest holdout MSE
+(papers/001, section II-A "Elite selection").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mbpo_jax import normalizer
+from mbpo_jax.normalizer import NormalizerState
+from mbpo_jax.replay import ReplayBuffer
+
+PRNGKey = jax.Array
+Params = Any
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "silu": nn.silu,
+    "swish": nn.swish,
+    "relu": nn.relu,
+    "tanh": nn.tanh,
+    "elu": nn.elu,
+    "gelu": nn.gelu,
+    "leaky_relu": nn.leaky_relu,
+}
+
+STEP_MODES = ("random_elite", "member", "mean")
+
+# Initial log-variance bounds in normalised target space (PETS/MBPO: max 0.5, min -10).
+MAX_LOGVAR_INIT = 0.5
+MIN_LOGVAR_INIT = -10.0
+
+
+def mbpo_weight_decays(num_hidden: int) -> tuple[float, ...]:
+    """MBPO's per-layer L2 coefficients, extended to any depth.
+
+    Hidden layer i gets min(2.5e-5 * (i + 1), 7.5e-5), the output layer 1e-4; for 4 hidden layers
+    this is MBPO's (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4).
+
+    Args:
+        num_hidden: number of hidden layers.
+
+    Returns:
+        num_hidden + 1 coefficients (hidden layers, then output).
+    """
+    return (*(min(2.5e-5 * (i + 1), 7.5e-5) for i in range(num_hidden)), 1e-4)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnsembleConfig:
+    """Dynamics-ensemble hyper-parameters (defaults: MBPO's MuJoCo model).
+
+    Attributes:
+        num_members: ensemble size M.
+        num_elites: B <= M members used for prediction (B = M: whole ensemble).
+        hidden_sizes: widths of the hidden layers.
+        activation: one of `ACTIVATIONS` (SiLU = swish, as MBPO/PETS).
+        probabilistic: Gaussian NLL with a log-variance head; False: deterministic MSE model.
+        learn_reward: predict the reward as an extra output; False: callers use env.reward_fn.
+        bootstrap: each member trains on its own bootstrap resample of the training split.
+        batch_size: minibatch rows per member per gradient step.
+        max_epochs: cap on training epochs per `fit`.
+        max_holdout: cap on holdout rows (MBPO: 5000).
+        patience: a member stops after this many epochs without relative holdout-MSE
+            improvement above `improvement_threshold` (MBPO: 5).
+        learning_rate: Adam step size.
+        weight_decays: L2 coefficient per layer (hidden layers, then output), len(hidden_sizes)
+            + 1 values; None: `mbpo_weight_decays`.
+        holdout_ratio: fraction of the data held out for early stopping and elites (MBPO: 0.2).
+        improvement_threshold: minimum relative holdout-MSE improvement (MBPO: 0.01).
+        logvar_bound_penalty: weight of sum(max_logvar) - sum(min_logvar) (PETS: 0.01).
+    """
+
+    num_members: int = 7
+    num_elites: int = 5
+    hidden_sizes: tuple[int, ...] = (200, 200, 200, 200)
+    activation: str = "silu"
+    probabilistic: bool = True
+    learn_reward: bool = True
+    bootstrap: bool = False
+    batch_size: int = 256
+    max_epochs: int = 200
+    max_holdout: int = 5000
+    patience: int = 5
+    learning_rate: float = 1e-3
+    weight_decays: tuple[float, ...] | None = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
+    holdout_ratio: float = 0.2
+    improvement_threshold: float = 0.01
+    logvar_bound_penalty: float = 0.01
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first invalid field."""
+        if self.num_members < 1:
+            raise ValueError(f"num_members must be >= 1, got {self.num_members}")
+        if not 1 <= self.num_elites <= self.num_members:
+            raise ValueError(
+                f"num_elites must be in [1, num_members={self.num_members}], got {self.num_elites}"
+            )
+        if len(self.hidden_sizes) == 0 or any(int(h) < 1 for h in self.hidden_sizes):
+            raise ValueError(
+                f"hidden_sizes must be non-empty positive ints, got {self.hidden_sizes}"
+            )
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(
+                f"activation {self.activation!r} unknown; valid: {sorted(ACTIVATIONS)}"
+            )
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.max_epochs < 1:
+            raise ValueError(f"max_epochs must be >= 1, got {self.max_epochs}")
+        if self.max_holdout < 0:
+            raise ValueError(f"max_holdout must be >= 0, got {self.max_holdout}")
+        if self.patience < 1:
+            raise ValueError(f"patience must be >= 1, got {self.patience}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if self.weight_decays is not None:
+            if len(self.weight_decays) != len(self.hidden_sizes) + 1:
+                raise ValueError(
+                    f"weight_decays needs len(hidden_sizes) + 1 = {len(self.hidden_sizes) + 1} "
+                    f"values (hidden layers, then output), got {len(self.weight_decays)}"
+                )
+            if any(w < 0 for w in self.weight_decays):
+                raise ValueError(f"weight_decays must be >= 0, got {self.weight_decays}")
+        if not 0.0 <= self.holdout_ratio < 1.0:
+            raise ValueError(f"holdout_ratio must be in [0, 1), got {self.holdout_ratio}")
+        if self.improvement_threshold < 0:
+            raise ValueError(
+                f"improvement_threshold must be >= 0, got {self.improvement_threshold}"
+            )
+        if self.logvar_bound_penalty < 0:
+            raise ValueError(f"logvar_bound_penalty must be >= 0, got {self.logvar_bound_penalty}")
+
+    @property
+    def layer_weight_decays(self) -> tuple[float, ...]:
+        """The effective per-layer L2 coefficients (hidden layers, then output)."""
+        if self.weight_decays is None:
+            return mbpo_weight_decays(len(self.hidden_sizes))
+        return tuple(self.weight_decays)
+
+
+@struct.dataclass
+class EnsembleState:
+    """Everything of the ensemble that changes; carried through jit.
+
+    Attributes:
+        params: flax params of one member, every leaf stacked on a leading [M] axis. Layers are
+            `hidden_{i}` and `out` (kernel, bias); probabilistic models add `max_logvar` and
+            `min_logvar` [T] (per member, normalised target space).
+        opt_state: Adam state, stacked per member (each member is optimised independently).
+        input_stats: NormalizerState of [obs, action], D = O + A.
+        target_stats: NormalizerState of [next_obs - obs, reward], D = T (T = O + 1, or O
+            without a reward output).
+        elites: int32 [B] member indices, best holdout MSE first.
+        holdout_mse: float32 [M] holdout MSE (normalised targets) of the kept snapshot of each
+            member at the last fit (+inf before any fit).
+    """
+
+    params: Params
+    opt_state: optax.OptState
+    input_stats: NormalizerState
+    target_stats: NormalizerState
+    elites: jax.Array
+    holdout_mse: jax.Array
+
+
+class _MemberMLP(nn.Module):
+    """One ensemble member: MLP -> (mean [..., T], log-variance [..., T] or None)."""
+
+    hidden_sizes: tuple[int, ...]
+    out_size: int
+    activation: str
+    probabilistic: bool
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array | None]:
+        # Truncated normal with std 1 / (2 sqrt(fan_in)), MBPO's and MBRL-Lib's initialiser.
+        init = nn.initializers.variance_scaling(0.25, "fan_in", "truncated_normal")
+        act = ACTIVATIONS[self.activation]
+        for i, width in enumerate(self.hidden_sizes):
+            x = act(nn.Dense(width, kernel_init=init, name=f"hidden_{i}")(x))
+        heads = 2 if self.probabilistic else 1
+        out = nn.Dense(heads * self.out_size, kernel_init=init, name="out")(x)
+        if not self.probabilistic:
+            return out, None
+        mean, raw_logvar = jnp.split(out, 2, axis=-1)
+        max_lv = self.param(
+            "max_logvar", nn.initializers.constant(MAX_LOGVAR_INIT), (self.out_size,)
+        )
+        min_lv = self.param(
+            "min_logvar", nn.initializers.constant(MIN_LOGVAR_INIT), (self.out_size,)
+        )
+        # PETS appendix A.1: smooth clamp into [min_logvar, max_logvar].
+        logvar = max_lv - nn.softplus(max_lv - raw_logvar)
+        logvar = min_lv + nn.softplus(logvar - min_lv)
+        return mean, logvar
+
+
+def gaussian_nll(mean: jax.Array, logvar: jax.Array, target: jax.Array) -> jax.Array:
+    """Exact Gaussian negative log-likelihood, averaged over all elements.
+
+    0.5 * mean[(target - mean)^2 exp(-logvar) + logvar + log(2 pi)]. The training objective is
+    MBPO's `2 * gaussian_nll - log(2 pi)` (same minimiser; keeps MBPO's decay/penalty scales).
+
+    Args:
+        mean, logvar, target: arrays of one shape [..., T].
+
+    Returns:
+        float32 scalar.
+    """
+    return 0.5 * jnp.mean(
+        jnp.square(target - mean) * jnp.exp(-logvar) + logvar + jnp.log(2.0 * jnp.pi)
+    )
+
+
+def _masked_permutation(key: PRNGKey, n: jax.Array, length: int) -> jax.Array:
+    """int32 [length]: entries [0, n) are a uniform random permutation of 0..n-1."""
+    u = jax.random.uniform(key, (length,))
+    u = jnp.where(jnp.arange(length) < n, u, 2.0)
+    return jnp.argsort(u).astype(jnp.int32)
+
+
+def _select_members(mask: jax.Array, new: Any, old: Any) -> Any:
+    """Per-member `where` over stacked pytrees; mask bool [M]."""
+
+    def sel(a, b):
+        return jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree.map(sel, new, old)
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsEnsemble:
+    """The ensemble: config plus pure methods; hashable and static under jit.
+
+    Attributes:
+        config: EnsembleConfig (validated on construction).
+        obs_size: O.
+        action_size: A.
+    """
+
+    config: EnsembleConfig
+    obs_size: int
+    action_size: int
+
+    def __post_init__(self) -> None:
+        self.config.validate()
+        if self.obs_size < 1:
+            raise ValueError(f"obs_size must be >= 1, got {self.obs_size}")
+        if self.action_size < 1:
+            raise ValueError(f"action_size must be >= 1, got {self.action_size}")
+
+    # ----------------------------------------------------------------- structure
+
+    @property
+    def input_size(self) -> int:
+        """O + A."""
+        return self.obs_size + self.action_size
+
+    @property
+    def target_size(self) -> int:
+        """T = O + 1 (delta obs, reward), or O when the reward is not learned."""
+        return self.obs_size + int(self.config.learn_reward)
+
+    @property
+    def net(self) -> _MemberMLP:
+        """The flax module of one member."""
+        c = self.config
+        return _MemberMLP(
+            hidden_sizes=tuple(c.hidden_sizes),
+            out_size=self.target_size,
+            activation=c.activation,
+            probabilistic=c.probabilistic,
+        )
+
+    @property
+    def optimizer(self) -> optax.GradientTransformation:
+        """Adam; L2 decay is part of the loss (MBPO), not decoupled."""
+        return optax.adam(self.config.learning_rate)
+
+    def _holdout_rows(self, capacity: int) -> int:
+        """Static number H of holdout slots (>= 1) for a buffer of `capacity` rows."""
+        c = self.config
+        return max(1, min(c.max_holdout, math.floor(capacity * c.holdout_ratio)))
+
+    # ----------------------------------------------------------------- init
+
+    def init(self, key: PRNGKey) -> EnsembleState:
+        """Fresh ensemble: M independently initialised members, identity normalisers.
+
+        Args:
+            key: PRNG key.
+
+        Returns:
+            EnsembleState; elites are members 0..B-1 until the first fit.
+        """
+        c = self.config
+        keys = jax.random.split(key, c.num_members)
+        dummy = jnp.zeros((1, self.input_size), jnp.float32)
+        params = jax.vmap(lambda k: self.net.init(k, dummy))(keys)
+        opt_state = jax.vmap(self.optimizer.init)(params)
+        return EnsembleState(
+            params=params,
+            opt_state=opt_state,
+            input_stats=normalizer.init(self.input_size),
+            target_stats=normalizer.init(self.target_size),
+            elites=jnp.arange(c.num_elites, dtype=jnp.int32),
+            holdout_mse=jnp.full((c.num_members,), jnp.inf, jnp.float32),
+        )
+
+    # ----------------------------------------------------------------- data
+
+    def inputs(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """Raw model inputs [..., O + A] = [obs, action]."""
+        return jnp.concatenate([obs, action], axis=-1).astype(jnp.float32)
+
+    def targets(self, obs: jax.Array, reward: jax.Array, next_obs: jax.Array) -> jax.Array:
+        """Raw model targets [..., T] = [next_obs - obs, reward] (reward only if learnt)."""
+        delta = (next_obs - obs).astype(jnp.float32)
+        if not self.config.learn_reward:
+            return delta
+        return jnp.concatenate([delta, reward[..., None].astype(jnp.float32)], axis=-1)
+
+    # ----------------------------------------------------------------- loss
+
+    def weight_decay(self, params: Params) -> jax.Array:
+        """sum_l wd_l * ||W_l||^2 / 2 over the kernels of one member (MBPO's L2 terms)."""
+        p = params["params"]
+        decays = self.config.layer_weight_decays
+        names = [f"hidden_{i}" for i in range(len(self.config.hidden_sizes))] + ["out"]
+        return sum(
+            wd * 0.5 * jnp.sum(jnp.square(p[name]["kernel"]))
+            for wd, name in zip(decays, names, strict=True)
+        )
+
+    def member_loss(
+        self, params: Params, x: jax.Array, y: jax.Array, weights: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """Training objective of one member on a (masked) minibatch of normalised data.
+
+        Args:
+            params: one member's params (no member axis).
+            x: [N, O + A] normalised inputs.
+            y: [N, T] normalised targets.
+            weights: [N] row weights (1 valid, 0 padding).
+
+        Returns:
+            (total loss, data term) scalars; the data term is MBPO's NLL form
+            mean[(mu - y)^2 exp(-s) + s] (probabilistic) or the MSE (deterministic), and the
+            total adds the log-variance bound penalty and the weight decay.
+        """
+        c = self.config
+        mean, logvar = self.net.apply(params, x)
+        n = jnp.maximum(jnp.sum(weights), 1.0)
+        sq = jnp.square(mean - y)
+        if c.probabilistic:
+            per_row = jnp.mean(sq * jnp.exp(-logvar) + logvar, axis=-1)
+            p = params["params"]
+            bound = c.logvar_bound_penalty * (jnp.sum(p["max_logvar"]) - jnp.sum(p["min_logvar"]))
+        else:
+            per_row = jnp.mean(sq, axis=-1)
+            bound = 0.0
+        data = jnp.sum(weights * per_row) / n
+        return data + bound + self.weight_decay(params), data
+
+    def _mse(self, params: Params, x: jax.Array, y: jax.Array, weights: jax.Array) -> jax.Array:
+        """float32 [M] weighted MSE of every member's mean on normalised data x [N, I], y [N, T]."""
+        mean, _ = jax.vmap(lambda p: self.net.apply(p, x))(params)
+        per_row = jnp.mean(jnp.square(mean - y), axis=-1)
+        return jnp.sum(per_row * weights, axis=-1) / jnp.maximum(jnp.sum(weights), 1.0)
+
+    def sgd_step(
+        self,
+        params: Params,
+        opt_state: optax.OptState,
+        active: jax.Array,
+        x: jax.Array,
+        y: jax.Array,
+        weights: jax.Array,
+    ) -> tuple[Params, optax.OptState, jax.Array]:
+        """One Adam step of every member on its own minibatch (vmapped over members).
+
+        Args:
+            params, opt_state: stacked over [M].
+            active: bool [M]; inactive (early-stopped) members are left unchanged.
+            x: [M, N, O + A] normalised inputs, y: [M, N, T] normalised targets.
+            weights: [N] row weights shared by the members (padding of the last batch).
+
+        Returns:
+            (params, opt_state, data loss [M]).
+        """
+        opt = self.optimizer
+
+        def one(p, o, xb, yb):
+            (_, data), g = jax.value_and_grad(self.member_loss, has_aux=True)(p, xb, yb, weights)
+            updates, o = opt.update(g, o, p)
+            return optax.apply_updates(p, updates), o, data
+
+        new_p, new_o, data = jax.vmap(one)(params, opt_state, x, y)
+        return (
+            _select_members(active, new_p, params),
+            _select_members(active, new_o, opt_state),
+            data,
+        )
+
+    # ----------------------------------------------------------------- fit
+
+    def fit(
+        self, state: EnsembleState, buffer: ReplayBuffer, key: PRNGKey
+    ) -> tuple[EnsembleState, dict[str, jax.Array]]:
+        """Trains every member to convergence on the valid rows of `buffer`, in one program.
+
+        Training continues from `state.params` and `state.opt_state` (as MBPO does between
+        fits). Steps (MBPO appendix C / MBRL-Lib `ModelTrainer`):
+
+        1. Random split of the `buffer.size` valid rows: n_hold = min(floor(size *
+           holdout_ratio), max_holdout) holdout rows, the rest train. If n_hold = 0 the
+           holdout MSE is measured on (up to H) training rows instead.
+        2. Input and target normalisers refit on the training split.
+        3. Epochs: each member draws its own permutation of the training rows (of its
+           bootstrap resample if `bootstrap`), minibatches of `batch_size` rows (the last one
+           partial, masked) -> one Adam step per minibatch for all members at once.
+        4. After each epoch, holdout MSE per member (normalised targets, all T dims). A member
+           whose MSE improved by more than `improvement_threshold` relative to its best keeps a
+           snapshot; after `patience` epochs without such an improvement it stops training.
+           The best starts at the MSE of the incoming params, so a fit never makes a member
+           worse on the holdout. The loop ends when every member has stopped or after
+           `max_epochs` epochs.
+        5. Each member is restored to its snapshot; elites = argsort(holdout MSE)[:B].
+
+        The loops are `lax.while_loop`s over traced trip counts (epochs, ceil(n_train /
+        batch_size) minibatches): compute scales with the current size. Only the per-epoch
+        permutation is a sort over the full capacity (M * C log C, negligible next to the
+        network passes).
+
+        Args:
+            state: current EnsembleState.
+            buffer: D_env; rows [0, buffer.size) are used, `terminal` is ignored.
+            key: PRNG key.
+
+        Returns:
+            (new state, metrics) with metrics
+              train_loss: float32 scalar, mean over members of the data loss of each member's
+                  last training epoch (NLL form or MSE, see `member_loss`);
+              train_loss_per_member: float32 [M];
+              holdout_mse: float32 [M] of the kept snapshots (normalised targets);
+              epochs: int32 scalar, epochs run;
+              member_epochs: int32 [M], epochs each member trained;
+              num_train, num_holdout: int32 scalars.
+        """
+        c = self.config
+        m_count, bs = c.num_members, c.batch_size
+        cap = buffer.capacity
+        size = jnp.asarray(buffer.size, jnp.int32)
+        data = buffer.data
+        x = self.inputs(data.obs, data.action)  # [C, I]
+        y = self.targets(data.obs, data.reward, data.next_obs)  # [C, T]
+        k_split, k_boot, k_loop = jax.random.split(key, 3)
+        rows = jnp.arange(cap, dtype=jnp.int32)
+
+        # 1. Holdout split (MBPO: min(int(n * ratio), 5000) rows, fresh every fit).
+        perm = _masked_permutation(k_split, size, cap)
+        n_hold = jnp.minimum(
+            jnp.floor(size.astype(jnp.float32) * c.holdout_ratio).astype(jnp.int32),
+            c.max_holdout,
+        )
+        n_train = size - n_hold
+        train_valid = rows < n_train
+        train_idx = jnp.take(perm, n_hold + rows, mode="clip")  # [C], valid where train_valid
+        scatter_at = jnp.where(train_valid, train_idx, cap)  # out of range -> dropped
+        train_mask = jnp.zeros((cap,), bool).at[scatter_at].set(True, mode="drop")
+
+        # 2. Normalisers on the training split (MBPO fits its scaler on the train inputs).
+        in_stats = normalizer.fit(x, mask=train_mask)
+        tgt_stats = normalizer.fit(y, mask=train_mask)
+        xn = normalizer.normalize(in_stats, x)
+        yn = normalizer.normalize(tgt_stats, y)
+
+        h_rows = self._holdout_rows(cap)
+        hold_idx = perm[:h_rows]  # training rows when n_hold == 0
+        hold_count = jnp.where(n_hold > 0, n_hold, jnp.minimum(n_train, h_rows))
+        hold_w = (jnp.arange(h_rows) < hold_count).astype(jnp.float32)
+        xh, yh = xn[hold_idx], yn[hold_idx]
+
+        # Per-member index pools: the training rows, or a bootstrap resample of them.
+        if c.bootstrap:
+            draw = jax.random.randint(k_boot, (m_count, cap), 0, jnp.maximum(n_train, 1))
+            pool = train_idx[draw]
+        else:
+            pool = jnp.broadcast_to(train_idx, (m_count, cap))
+        n_batches = (n_train + bs - 1) // bs
+
+        def epoch_indices(k):
+            u = jax.random.uniform(k, (m_count, cap))
+            u = jnp.where(train_valid[None, :], u, 2.0)
+            order = jnp.argsort(u, axis=1)
+            idx = jnp.take_along_axis(pool, order, axis=1)
+            # Padding so the last (partial) minibatch slice never clamps.
+            return jnp.pad(idx, ((0, 0), (0, bs)))
+
+        def run_epoch(params, opt_state, active, k):
+            idx = epoch_indices(k)
+
+            def cond(carry):
+                return carry[0] < n_batches
+
+            def body(carry):
+                b, params, opt_state, loss_sum = carry
+                start = b * bs
+                bidx = jax.lax.dynamic_slice_in_dim(idx, start, bs, axis=1)  # [M, bs]
+                w = ((start + jnp.arange(bs)) < n_train).astype(jnp.float32)
+                params, opt_state, loss = self.sgd_step(
+                    params, opt_state, active, xn[bidx], yn[bidx], w
+                )
+                return b + 1, params, opt_state, loss_sum + loss
+
+            init = (jnp.int32(0), params, opt_state, jnp.zeros((m_count,), jnp.float32))
+            _, params, opt_state, loss_sum = jax.lax.while_loop(cond, body, init)
+            return params, opt_state, loss_sum / jnp.maximum(n_batches, 1).astype(jnp.float32)
+
+        def cond(carry):
+            epoch, active = carry[0], carry[6]
+            return (epoch < c.max_epochs) & jnp.any(active)
+
+        def body(carry):
+            epoch, key, params, opt_state, best, best_mse, active, since, loss, m_epochs = carry
+            key, k = jax.random.split(key)
+            params, opt_state, epoch_loss = run_epoch(params, opt_state, active, k)
+            loss = jnp.where(active, epoch_loss, loss)
+            m_epochs = m_epochs + active.astype(jnp.int32)
+            mse = self._mse(params, xh, yh, hold_w)
+            # MBPO `_save_best`: relative improvement (best - mse) / best > threshold.
+            improved = active & ((best_mse - mse) > c.improvement_threshold * best_mse)
+            best = _select_members(improved, params, best)
+            best_mse = jnp.where(improved, mse, best_mse)
+            since = jnp.where(improved, 0, since + active.astype(jnp.int32))
+            active = active & (since < c.patience)
+            return epoch + 1, key, params, opt_state, best, best_mse, active, since, loss, m_epochs
+
+        init_mse = self._mse(state.params, xh, yh, hold_w)
+        carry = (
+            jnp.int32(0),
+            k_loop,
+            state.params,
+            state.opt_state,
+            state.params,
+            init_mse,
+            jnp.ones((m_count,), bool),
+            jnp.zeros((m_count,), jnp.int32),
+            jnp.zeros((m_count,), jnp.float32),
+            jnp.zeros((m_count,), jnp.int32),
+        )
+        epoch, _, _, opt_state, best, best_mse, _, _, loss, m_epochs = jax.lax.while_loop(
+            cond, body, carry
+        )
+        elites = jnp.argsort(best_mse)[: c.num_elites].astype(jnp.int32)
+        new_state = state.replace(
+            params=best,
+            opt_state=opt_state,
+            input_stats=in_stats,
+            target_stats=tgt_stats,
+            elites=elites,
+            holdout_mse=best_mse,
+        )
+        metrics = {
+            "train_loss": jnp.mean(loss),
+            "train_loss_per_member": loss,
+            "holdout_mse": best_mse,
+            "epochs": epoch,
+            "member_epochs": m_epochs,
+            "num_train": n_train,
+            "num_holdout": n_hold,
+        }
+        return new_state, metrics
+
+    # ----------------------------------------------------------------- prediction
+
+    def _predict_params(
+        self, state: EnsembleState, params: Params, obs: jax.Array, action: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """De-normalised (mean, logvar) [K, ..., T] of the K members stacked in `params`."""
+        batch_shape = obs.shape[:-1]
+        x = normalizer.normalize(state.input_stats, self.inputs(obs, action))
+        x = x.reshape((-1, self.input_size))
+        mean, logvar = jax.vmap(lambda p: self.net.apply(p, x))(params)
+        std = state.target_stats.std
+        mean = mean * std + state.target_stats.mean
+        # Raw-unit variance is var * std^2; the deterministic model has zero variance.
+        logvar = jnp.full_like(mean, -jnp.inf) if logvar is None else logvar + 2.0 * jnp.log(std)
+        k = mean.shape[0]
+        shape = (k, *batch_shape, self.target_size)
+        return mean.reshape(shape), logvar.reshape(shape)
+
+    def predict(
+        self, state: EnsembleState, obs: jax.Array, action: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """Every member's Gaussian over [next_obs - obs, reward], de-normalised.
+
+        This is also the helper for uncertainty measures over the whole ensemble (MAX's
+        Jensen-Shannon utility, disagreement): all M members' means and log-variances at once.
+
+        Args:
+            state: EnsembleState.
+            obs: [N, O] (any leading axes [...] work).
+            action: [N, A].
+
+        Returns:
+            (mean, logvar), each float32 [M, N, T] with T = O + 1 ([delta_obs, reward]) or O if
+            `learn_reward=False`. The deterministic model returns logvar = -inf (zero variance).
+        """
+        return self._predict_params(state, state.params, obs, action)
+
+    def elite_params(self, state: EnsembleState) -> Params:
+        """The elites' params, stacked on a leading [B] axis (best holdout MSE first)."""
+        return jax.tree.map(lambda p: p[state.elites], state.params)
+
+    def disagreement(self, state: EnsembleState, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """Epistemic spread: variance across all members of the predicted means, summed over T.
+
+        Args:
+            state: EnsembleState.
+            obs: [N, O]; action: [N, A].
+
+        Returns:
+            float32 [N].
+        """
+        mean, _ = self.predict(state, obs, action)
+        return jnp.sum(jnp.var(mean, axis=0), axis=-1)
+
+    def step(
+        self,
+        state: EnsembleState,
+        obs: jax.Array,
+        action: jax.Array,
+        key: PRNGKey,
+        mode: str = "random_elite",
+        member_idx: jax.Array | None = None,
+    ) -> tuple[jax.Array, jax.Array]:
+        """Samples one model transition per row.
+
+        Modes (PETS section 5 propagation; MBPO appendix C):
+          "random_elite": each row draws a uniformly random elite and samples its Gaussian
+              (MBPO; PETS TS-1). Only the B elites are evaluated.
+          "member": row i samples the Gaussian of member `member_idx[i]` (an index into all M
+              members, in [0, M); pass `state.elites[j]` to address elites) - PETS TS-inf.
+          "mean": mean over the elites of their means, no noise.
+
+        Args:
+            state: EnsembleState.
+            obs: [N, O] (any leading axes [...] work).
+            action: [N, A].
+            key: PRNG key (unused by "mean").
+            mode: static, one of `STEP_MODES`.
+            member_idx: int [N], required by "member".
+
+        Returns:
+            (next_obs [N, O], reward [N]). With `learn_reward=False` the reward is zeros:
+            callers use env.reward_fn(obs, action, next_obs) instead.
+        """
+        if mode not in STEP_MODES:
+            raise ValueError(f"mode {mode!r} unknown; valid: {STEP_MODES}")
+        key_member, key_noise = jax.random.split(key)
+        if mode == "mean":
+            mean, _ = self._predict_params(state, self.elite_params(state), obs, action)
+            sample = jnp.mean(mean, axis=0)
+        else:
+            if mode == "random_elite":
+                mean, logvar = self._predict_params(state, self.elite_params(state), obs, action)
+                idx = jax.random.randint(key_member, obs.shape[:-1], 0, self.config.num_elites)
+            else:
+                if member_idx is None:
+                    raise ValueError('mode="member" needs member_idx [N]')
+                chex.assert_shape(member_idx, obs.shape[:-1])
+                mean, logvar = self.predict(state, obs, action)
+                idx = member_idx.astype(jnp.int32)
+            pick = idx[None, ..., None]
+            mean = jnp.take_along_axis(mean, pick, axis=0)[0]
+            logvar = jnp.take_along_axis(logvar, pick, axis=0)[0]
+            noise = jax.random.normal(key_noise, mean.shape, mean.dtype)
+            sample = mean + jnp.exp(0.5 * logvar) * noise
+        next_obs = obs + sample[..., : self.obs_size]
+        if self.config.learn_reward:
+            reward = sample[..., self.obs_size]
+        else:
+            reward = jnp.zeros(obs.shape[:-1], sample.dtype)
+        return next_obs, reward
