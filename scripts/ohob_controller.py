@@ -9,8 +9,8 @@ it to -y), tilting toward the hole is
     tau_x = +(k_p y + k_d ydot)
 
 where the k_d term brakes the ball so it does not oscillate about the hole (the plate's own
-2 Hz mode is damped by its hinges, so it needs no feedback). N episodes run from random starts in one compiled call
-(vmap over episodes, `lax.scan` over steps).
+2 Hz mode is damped by its hinges, so it needs no feedback). N episodes run from random starts
+in one compiled call (vmap over episodes, `lax.scan` over steps).
 
     python -m scripts.ohob_controller --episodes 256
 """
