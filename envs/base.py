@@ -154,24 +154,35 @@ class ResampleAutoReset(Wrapper):
     def step(self, state: State, action: jax.Array) -> State:
         state = self.env.step(state, action)
         keys = jax.vmap(lambda k: jax.random.split(k, 2))(state.info["reset_rng"])
-        fresh = self.env.reset(keys[:, 0])
         done = state.done.astype(bool)
 
         def where_done(new: Any, old: Any) -> Any:
             d = jnp.reshape(done, done.shape + (1,) * (jnp.ndim(old) - done.ndim))
-            return jnp.where(d, new, old)
+            return jnp.where(d, new, old).astype(jnp.result_type(old))
 
-        info = dict(state.info)
-        for name, value in fresh.info.items():
-            if name not in self._KEEP and name in info:
-                info[name] = jax.tree.map(where_done, value, info[name])
+        def replace_done(operand: tuple[Any, jax.Array, dict]) -> tuple[Any, jax.Array, dict]:
+            pipeline_state, obs, info = operand
+            fresh = self.env.reset(keys[:, 0])
+            info = dict(info)
+            for name, value in fresh.info.items():
+                if name not in self._KEEP and name in info:
+                    info[name] = jax.tree.map(where_done, value, info[name])
+            return (
+                jax.tree.map(where_done, fresh.pipeline_state, pipeline_state),
+                where_done(fresh.obs, obs),
+                info,
+            )
+
+        # A reset costs an `mjx.forward` per environment; skip it on the (most) steps where no
+        # episode of the batch ended. This wrapper sits outside the vmap, so the cond on the
+        # whole batch stays a real branch instead of becoming a select.
+        operand = (state.pipeline_state, state.obs, dict(state.info))
+        pipeline_state, obs, info = jax.lax.cond(
+            jnp.any(done), replace_done, lambda op: op, operand
+        )
         info["final_obs"] = state.obs
         info["reset_rng"] = keys[:, 1]
-        return state.replace(
-            pipeline_state=jax.tree.map(where_done, fresh.pipeline_state, state.pipeline_state),
-            obs=where_done(fresh.obs, state.obs),
-            info=info,
-        )
+        return state.replace(pipeline_state=pipeline_state, obs=obs, info=info)
 
 
 def wrap_for_training(env: Env, episode_length: int = 1000) -> Env:
@@ -188,4 +199,3 @@ def wrap_for_training(env: Env, episode_length: int = 1000) -> Env:
     if episode_length <= 0:
         raise ValueError(f"episode_length must be positive, got {episode_length}")
     return ResampleAutoReset(VmapWrapper(EpisodeWrapper(env, episode_length, action_repeat=1)))
-

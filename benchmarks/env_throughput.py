@@ -1,0 +1,117 @@
+"""Environment throughput: env steps per second of the MJX environments.
+
+For each environment, physics mode and batch size, one jitted `lax.scan` of `--steps` vmapped
+env steps (random actions) is compiled (the compile time is reported apart) and then timed over
+`--repeats` runs; the best run gives steps/s = batch * steps / seconds.
+
+    python benchmarks/env_throughput.py --batch-sizes 1 128 4096 --steps 100 --out env.json
+
+By default every registered environment except the toy point mass is measured, so new MJX
+environments get a row automatically; one that fails to import or build is skipped with a
+message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import envs
+
+_NOT_MJX = {"point_mass"}
+
+
+def measure(env, batch: int, steps: int, repeats: int) -> dict[str, float]:
+    """Compiles and times a scan of `steps` batched env steps.
+
+    Returns:
+        dict with compile_s (first call, including compile), best run_s, steps_per_s.
+    """
+    step = jax.vmap(env.step)
+
+    @jax.jit
+    def run(state, key):
+        def body(state, k):
+            action = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
+            return step(state, action), None
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state
+
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+    jax.block_until_ready(state.obs)
+    t0 = time.perf_counter()
+    out = run(state, jax.random.PRNGKey(1))
+    jax.block_until_ready(out.obs)
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        out = run(state, jax.random.PRNGKey(2 + r))
+        jax.block_until_ready(out.obs)
+        best = min(best, time.perf_counter() - t0)
+    return {"compile_s": compile_s, "run_s": best, "steps_per_s": batch * steps / best}
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    default_envs = [n for n in envs.names() if n not in _NOT_MJX]
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--envs", nargs="+", default=default_envs, help="environment names")
+    p.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 128, 4096])
+    p.add_argument("--physics", nargs="+", default=["faithful", "fast"])
+    p.add_argument("--steps", type=int, default=100, help="env steps per timed run")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs (the best is kept)")
+    p.add_argument("--out", type=str, default=None, help="write the rows as JSON here")
+    args = p.parse_args(argv)
+
+    device = jax.devices()[0]
+    print(f"# device: {device.platform} {device.device_kind}; jax {jax.__version__}")
+    rows = []
+    for name in args.envs:
+        for physics in args.physics:
+            try:
+                env = envs.make(name, physics=physics)
+            except Exception as e:  # a missing / broken env must not stop the benchmark
+                print(f"# skipping {name} ({physics}): {type(e).__name__}: {e}")
+                break
+            for batch in args.batch_sizes:
+                r = measure(env, batch, args.steps, args.repeats)
+                row = {"env": name, "physics": physics, "batch": batch, "steps": args.steps, **r}
+                rows.append(row)
+                print(
+                    f"# {name:18s} {physics:8s} batch {batch:5d}: {r['steps_per_s']:12.0f} "
+                    f"steps/s (compile {r['compile_s']:.1f} s)",
+                    flush=True,
+                )
+
+    print()
+    print("| env | physics | batch | env steps/s | compile (s) |")
+    print("|---|---|---:|---:|---:|")
+    for r in rows:
+        print(
+            f"| {r['env']} | {r['physics']} | {r['batch']} | {r['steps_per_s']:.0f} "
+            f"| {r['compile_s']:.1f} |"
+        )
+    if args.out:
+        meta = {
+            "device": f"{device.platform} {device.device_kind}",
+            "host": platform.node(),
+            "jax": jax.__version__,
+            "date": time.strftime("%Y-%m-%d"),
+            "command": " ".join(sys.argv),
+        }
+        Path(args.out).write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+        print(f"wrote {args.out}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""Parity of the MJX environments with Gymnasium's own Hopper-v5 and HalfCheetah-v5.
+
+Both sides start from the same (qpos, qvel), set through Gymnasium's `set_state` (which runs
+`mj_forward`, like `MjxEnv._init_data`), and take the same actions.
+
+Tolerances. MJX runs in float32 (relative precision 1.2e-7) against MuJoCo's float64. The
+observations are O(1)-O(10) and the Newton solver stops on a float32 cost improvement, so a
+single step carries errors of order 1e-6 to 1e-5 (largest seen: 2e-5, printed by the test);
+`ONE_STEP_ATOL = 1e-4` leaves a 5x margin while still catching any modelling difference (a
+wrong frame skip, integrator, solver option or observation term moves the state by >= 1e-2).
+Rewards are differences of positions over dt (0.008 s / 0.05 s), which amplifies the position
+error by 1/dt, so they get the same absolute tolerance on errors ~1e-6.
+
+Horizon. Contacts make the dynamics chaotic: a float32 rounding difference grows with every
+impact. The multi-step test holds `TRAJ_ATOL = 1e-3` on every observation entry for
+`HORIZON[name]` steps: Hopper stays within it for ~100 steps (0.8 s), HalfCheetah, whose six
+feet/shins hit the floor often, for ~3 steps on the worst of the trajectories (median ~20).
+The test prints the per-step largest and median error and the step at which each first
+exceeds the tolerance.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+
+ONE_STEP_ATOL = 1e-4
+TRAJ_ATOL = 1e-3
+HORIZON = {"hopper": 50, "halfcheetah": 3}
+N_STATES = 24
+N_TRAJ = 12
+T_TRAJ = 60
+GYM_ID = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5"}
+
+
+class _Case:
+    """An MJX env, its jitted batched functions and the matching Gymnasium env (compiled once)."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.env = envs.make(name)
+        self.reset_to = jax.jit(jax.vmap(self.env.reset_to))
+        self.step = jax.jit(jax.vmap(self.env.step))
+        self.gym = gym.make(GYM_ID[name]).unwrapped
+        self.gym.reset(seed=0)
+
+    def random_states(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """States around the initial pose, low enough that most touch the floor."""
+        m = self.gym.model
+        if self.name == "hopper":
+            qpos = self.gym.init_qpos + rng.uniform(-0.1, 0.1, (n, m.nq))
+            qpos[:, 1] = rng.uniform(0.9, 1.3, n)  # torso height: foot in / above the floor
+            qvel = rng.uniform(-1.0, 1.0, (n, m.nv))
+        else:
+            qpos = self.gym.init_qpos + rng.uniform(-0.3, 0.3, (n, m.nq))
+            qpos[:, 1] = rng.uniform(-0.2, 0.1, n)  # rootz offset: legs pressed into the floor
+            qvel = rng.normal(0.0, 1.0, (n, m.nv))
+        return qpos, qvel
+
+    def gym_rollout(self, qpos, qvel, actions):
+        """Gymnasium trajectories. actions [T, n, A] -> obs [T, n, O], reward, terminated, ncon."""
+        t, n = actions.shape[:2]
+        obs = np.zeros((t, n, self.env.observation_size))
+        rew = np.zeros((t, n))
+        term = np.zeros((t, n), dtype=bool)
+        ncon = np.zeros(n, dtype=int)
+        for i in range(n):
+            self.gym.set_state(qpos[i], qvel[i])
+            # MJX starts from a zero warm start; so does this (the solver converges regardless)
+            self.gym.data.qacc_warmstart[:] = 0.0
+            ncon[i] = self.gym.data.ncon
+            for k in range(t):
+                obs[k, i], rew[k, i], term[k, i], _, _ = self.gym.step(actions[k, i])
+        return obs, rew, term, ncon
+
+    def mjx_rollout(self, qpos, qvel, actions):
+        state = self.reset_to(jnp.asarray(qpos), jnp.asarray(qvel))
+        obs, rew, term = [], [], []
+        for a in actions:
+            state = self.step(state, jnp.asarray(a, dtype=jnp.float32))
+            obs.append(np.asarray(state.obs))
+            rew.append(np.asarray(state.reward))
+            term.append(np.asarray(state.done) > 0)
+        return np.stack(obs), np.stack(rew), np.stack(term)
+
+
+@pytest.fixture(scope="module", params=["hopper", "halfcheetah"])
+def case(request):
+    return _Case(request.param)
+
+
+def test_one_step_matches_gymnasium(case):
+    rng = np.random.default_rng(1)
+    qpos, qvel = case.random_states(rng, N_STATES)
+    actions = rng.uniform(-1.0, 1.0, (1, N_STATES, case.env.action_size))
+    obs_g, rew_g, term_g, ncon = case.gym_rollout(qpos, qvel, actions)
+    obs_m, rew_m, term_m = case.mjx_rollout(qpos, qvel, actions)
+    obs_err = np.abs(obs_m - obs_g).max()
+    rew_err = np.abs(rew_m - rew_g).max()
+    print(
+        f"\n[{case.name}] one step, {N_STATES} states ({(ncon > 0).sum()} in floor contact): "
+        f"max |obs err| {obs_err:.2e}, max |reward err| {rew_err:.2e}, "
+        f"termination mismatches {(term_m != term_g).sum()}"
+    )
+    assert (ncon > 0).mean() >= 0.25, "too few contact states to test contact dynamics"
+    np.testing.assert_allclose(obs_m, obs_g, atol=ONE_STEP_ATOL, rtol=0)
+    np.testing.assert_allclose(rew_m, rew_g, atol=ONE_STEP_ATOL, rtol=0)
+    np.testing.assert_array_equal(term_m, term_g)
+
+
+def test_trajectory_stays_close(case):
+    rng = np.random.default_rng(2)
+    qpos, qvel = case.random_states(rng, N_TRAJ)
+    if case.name == "hopper":
+        # start healthy (near the reset pose) so the trajectory is a real hopping episode
+        qpos[:, 1] = case.gym.init_qpos[1] + rng.uniform(-0.02, 0.0, N_TRAJ)
+        qpos[:, 2] = rng.uniform(-0.05, 0.05, N_TRAJ)
+    actions = rng.uniform(-1.0, 1.0, (T_TRAJ, N_TRAJ, case.env.action_size))
+    obs_g, _, term_g, _ = case.gym_rollout(qpos, qvel, actions)
+    obs_m, _, term_m = case.mjx_rollout(qpos, qvel, actions)
+    err = np.abs(obs_m - obs_g).max(axis=-1)  # [T, n]
+    worst, median = err.max(axis=1), np.median(err, axis=1)
+
+    def first_exceed(e):
+        over = np.nonzero(e > TRAJ_ATOL)[0]
+        return int(over[0]) + 1 if len(over) else f">{T_TRAJ}"
+
+    shown = [k for k in (1, 2, 3, 5, 10, 20, 30, 50, 60) if k <= T_TRAJ]
+    print(
+        f"\n[{case.name}] trajectory of {T_TRAJ} steps x {N_TRAJ}: "
+        + ", ".join(f"t={k}: max {worst[k - 1]:.1e} med {median[k - 1]:.1e}" for k in shown)
+        + f"\n[{case.name}] first step over {TRAJ_ATOL:g}: worst trajectory "
+        f"{first_exceed(worst)}, median {first_exceed(median)}; "
+        f"termination agrees for {int((term_m == term_g).all(axis=1).sum())}/{T_TRAJ} steps"
+    )
+    h = HORIZON[case.name]
+    assert worst[:h].max() <= TRAJ_ATOL
+    np.testing.assert_array_equal(term_m[:h], term_g[:h])

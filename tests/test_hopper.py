@@ -1,0 +1,150 @@
+"""Hopper: shapes under jit/vmap/scan, determinism, reset bounds, reward_fn/termination_fn on
+real transitions, and the resampling training wrapper.
+
+One compiled rollout (a `lax.scan` over the training wrapper's step) serves most tests, since an
+MJX compile costs ~15-40 s on the CI CPU.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+
+B, T, EPISODE = 16, 24, 8
+# a narrow healthy angle makes some episodes terminate within a few steps, so one short rollout
+# shows terminations and truncations side by side
+ANGLE = (-0.05, 0.05)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.make("hopper", healthy_angle_range=ANGLE)
+
+
+@pytest.fixture(scope="module")
+def rollout(env):
+    """A T-step rollout of B training envs under random actions (one jit of lax.scan)."""
+    train_env = envs.wrap_for_training(env, episode_length=EPISODE)
+
+    @jax.jit
+    def run(key):
+        k_reset, k_act = jax.random.split(key)
+        state = train_env.reset(jax.random.split(k_reset, B))
+
+        def body(state, k):
+            action = jax.random.uniform(k, (B, env.action_size), minval=-1.0, maxval=1.0)
+            nxt = train_env.step(state, action)
+            out = {
+                "obs": state.obs,
+                "action": action,
+                "reward": nxt.reward,
+                "done": nxt.done,
+                "truncation": nxt.info["truncation"],
+                "final_obs": nxt.info["final_obs"],
+                "next_obs": nxt.obs,
+                "x_velocity": nxt.metrics["x_velocity"],
+            }
+            return nxt, out
+
+        _, traj = jax.lax.scan(body, state, jax.random.split(k_act, T))
+        return state, traj
+
+    first, traj = run(jax.random.PRNGKey(0))
+    return run, first, jax.tree.map(np.asarray, traj)
+
+
+def test_sizes(env):
+    assert env.observation_size == 11
+    assert env.action_size == 3
+    assert env.dt == pytest.approx(0.008)
+
+
+def test_shapes_and_dtypes(env, rollout):
+    _, first, traj = rollout
+    assert first.obs.shape == (B, 11) and first.obs.dtype == jnp.float32
+    assert traj["obs"].shape == (T, B, 11) and traj["obs"].dtype == np.float32
+    assert traj["reward"].shape == (T, B) and traj["reward"].dtype == np.float32
+    assert traj["done"].shape == (T, B) and traj["done"].dtype == np.float32
+    assert traj["final_obs"].shape == (T, B, 11)
+    assert np.isfinite(traj["obs"]).all()
+
+
+def test_deterministic_for_a_key(env, rollout):
+    run, first, traj = rollout
+    first2, traj2 = run(jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(first.obs, first2.obs)
+    np.testing.assert_array_equal(traj["final_obs"], np.asarray(traj2["final_obs"]))
+    s1 = env.reset(jax.random.PRNGKey(3))
+    s2 = env.reset(jax.random.PRNGKey(4))
+    assert not np.allclose(s1.obs, s2.obs)
+
+
+def test_reset_bounds(env):
+    keys = jax.random.split(jax.random.PRNGKey(5), 256)
+    state = jax.jit(jax.vmap(env.reset))(keys)
+    qpos, qvel = np.asarray(state.pipeline_state.qpos), np.asarray(state.pipeline_state.qvel)
+    qpos0 = env.mj_model.qpos0
+    s = env.reset_noise_scale
+    assert np.all(np.abs(qpos - qpos0) <= s + 1e-6)
+    assert np.all(np.abs(qvel) <= s + 1e-6)
+    # uniform, not a point: the noise fills most of its interval
+    assert np.abs(qpos - qpos0).max() > 0.9 * s
+    np.testing.assert_allclose(np.asarray(state.obs), np.concatenate([qpos[:, 1:], qvel], 1))
+
+
+def test_termination_and_truncation_reported_separately(rollout):
+    _, _, traj = rollout
+    done = traj["done"] > 0
+    trunc = traj["truncation"] > 0
+    terminated = done & ~trunc
+    assert terminated.any(), "expected some terminations with the narrow healthy angle"
+    assert trunc.any(), "expected some time-limit truncations"
+    assert not (trunc & ~done).any()
+    # a truncation happens exactly at the time limit of an episode that did not terminate
+    for b in range(B):
+        steps = 0
+        for t in range(T):
+            steps += 1
+            assert bool(trunc[t, b]) == (steps == EPISODE and not terminated[t, b])
+            if done[t, b]:
+                steps = 0
+
+
+def test_final_obs_and_fresh_resets(env, rollout):
+    _, _, traj = rollout
+    done = traj["done"] > 0
+    # where the episode continues, final_obs is the observation carried on
+    np.testing.assert_array_equal(traj["final_obs"][~done], traj["next_obs"][~done])
+    # where it ended, final_obs is the state reached (unhealthy iff terminated) and obs is a
+    # fresh reset state
+    term_from_obs = np.asarray(env.termination_fn(traj["obs"], traj["action"], traj["final_obs"]))
+    np.testing.assert_array_equal(term_from_obs, done & ~(traj["truncation"] > 0))
+    fresh = traj["next_obs"][done]
+    s = env.reset_noise_scale
+    assert np.all(np.abs(fresh[:, 5:]) <= s + 1e-6)  # velocities
+    assert np.all(np.abs(fresh[:, 0] - 1.25) <= s + 1e-6)  # height
+    assert not np.allclose(fresh, traj["final_obs"][done])
+    # each reset is a new draw
+    assert len({tuple(np.round(o, 7)) for o in fresh}) == len(fresh)
+
+
+def test_reward_and_termination_fns_on_real_transitions(env, rollout):
+    _, _, traj = rollout
+    obs, action, next_obs = traj["obs"], traj["action"], traj["final_obs"]
+    terminated = (traj["done"] > 0) & ~(traj["truncation"] > 0)
+    np.testing.assert_array_equal(env.termination_fn(obs, action, next_obs), terminated)
+    r_fn = np.asarray(env.reward_fn(obs, action, next_obs))
+    # the exact part (healthy bonus - control cost) matches; the forward term is approximated
+    forward_err = (r_fn - traj["reward"]) - (next_obs[..., 5] - traj["x_velocity"])
+    np.testing.assert_allclose(forward_err, 0.0, atol=1e-5)
+    err = np.abs(r_fn - traj["reward"])
+    print(
+        f"\n[hopper] reward_fn vs simulator on {err.size} transitions: forward velocity "
+        f"approximation (end-of-step qvel[0] vs (x1 - x0) / dt) |err| mean {err.mean():.3f}, "
+        f"max {err.max():.3f}; reward scale mean |r| {np.abs(traj['reward']).mean():.3f}"
+    )
+    assert err.mean() < 0.25
