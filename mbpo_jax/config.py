@@ -1,0 +1,321 @@
+"""Frozen MBPO configuration and the per-environment presets, all in one place.
+
+Sizes, counts and capacities are static (they shape the compiled program); rates and ratios are
+plain numbers. Every field can be overridden from the CLI (`--set sac.learning_rate=1e-4`).
+Values follow the original MBPO defaults (Janner et al. 2019, appendix C) unless noted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from mbpo_jax.dynamics import EnsembleConfig
+from mbpo_jax.sac import SACConfig
+
+
+@dataclass(frozen=True)
+class MBPOConfig:
+    """Everything one MBPO run needs.
+
+    Structure (static):
+        env: registered environment name (`envs.names()`).
+        env_options: extra `envs.make` options as (name, value) pairs.
+        num_envs: parallel environments per seed (the paper: 1).
+        episode_length: time limit of training and evaluation episodes.
+        steps_per_epoch: environment transitions per epoch (per seed, all envs together).
+        init_exploration_steps: transitions of a uniform random policy before learning starts.
+        model_train_freq: transitions between two model fits (each followed by fresh rollouts).
+        rollout_batch_size: branched rollouts started per model fit.
+        retain_epochs: epochs of model rollouts D_model keeps (its capacity is
+            rollout_batch_size * max k * fits per epoch * retain_epochs, as in MBPO's code).
+        num_sac_updates: SAC gradient updates G per environment transition.
+        env_capacity: capacity of D_env (0: the total number of steps of the run).
+        total_steps: transitions per seed of the whole run (the CLI's default budget).
+        eval_episodes: parallel deterministic test episodes per evaluation.
+        eval_every: epochs between evaluations.
+        physics: "faithful" or "fast" MJX physics.
+    Numbers:
+        real_ratio: share of each SAC batch drawn from D_env (the rest from D_model).
+        rollout_schedule: (start epoch, end epoch, min k, max k), truncated linear in the epoch.
+    Components:
+        ensemble: dynamics-model configuration.
+        sac: SAC configuration.
+    """
+
+    env: str = "hopper"
+    env_options: tuple[tuple[str, Any], ...] = ()
+    num_envs: int = 1
+    episode_length: int = 1000
+    steps_per_epoch: int = 1000
+    init_exploration_steps: int = 5000
+    model_train_freq: int = 250
+    rollout_batch_size: int = 100_000
+    retain_epochs: int = 1
+    num_sac_updates: int = 20
+    env_capacity: int = 0
+    total_steps: int = 125_000
+    eval_episodes: int = 100
+    eval_every: int = 1
+    physics: str = "faithful"
+    real_ratio: float = 0.05
+    rollout_schedule: tuple[int, int, int, int] = (20, 150, 1, 15)
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
+
+    # --- derived sizes --------------------------------------------------------------------
+    @property
+    def max_rollout_length(self) -> int:
+        return int(max(self.rollout_schedule[2], self.rollout_schedule[3]))
+
+    @property
+    def fits_per_epoch(self) -> int:
+        return max(1, self.steps_per_epoch // self.model_train_freq)
+
+    @property
+    def model_capacity(self) -> int:
+        return (
+            self.rollout_batch_size
+            * self.max_rollout_length
+            * self.fits_per_epoch
+            * self.retain_epochs
+        )
+
+    @property
+    def env_buffer_capacity(self) -> int:
+        return self.env_capacity or self.total_steps
+
+    @property
+    def sac_real_batch(self) -> int:
+        return int(round(self.sac.batch_size * self.real_ratio))
+
+    def validate(self) -> MBPOConfig:
+        """Checks the configuration before anything compiles; raises ValueError naming the field.
+
+        Returns:
+            self, so that `config.validate()` can be chained.
+        """
+        import envs  # late: importing the registry is cheap, building an env is not
+
+        if self.env not in envs.names():
+            raise ValueError(f"env: unknown environment {self.env!r}; valid: {envs.names()}")
+        if self.physics not in ("faithful", "fast"):
+            raise ValueError(f"physics: must be 'faithful' or 'fast', got {self.physics!r}")
+        positive = (
+            "num_envs",
+            "episode_length",
+            "steps_per_epoch",
+            "model_train_freq",
+            "rollout_batch_size",
+            "retain_epochs",
+            "num_sac_updates",
+            "total_steps",
+            "eval_episodes",
+            "eval_every",
+        )
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
+        if self.init_exploration_steps < 0 or self.env_capacity < 0:
+            raise ValueError("init_exploration_steps and env_capacity must be >= 0")
+        for name in ("steps_per_epoch", "model_train_freq", "init_exploration_steps"):
+            if getattr(self, name) % self.num_envs:
+                raise ValueError(
+                    f"{name}: {getattr(self, name)} is not a multiple of num_envs={self.num_envs}"
+                )
+        if self.steps_per_epoch % self.model_train_freq:
+            raise ValueError(
+                f"model_train_freq: {self.model_train_freq} does not divide "
+                f"steps_per_epoch={self.steps_per_epoch}"
+            )
+        if not 0.0 <= self.real_ratio <= 1.0:
+            raise ValueError(f"real_ratio: must be in [0, 1], got {self.real_ratio}")
+        start, end, k_min, k_max = self.rollout_schedule
+        if len(self.rollout_schedule) != 4 or end < start or k_min < 1 or k_max < 1:
+            raise ValueError(
+                "rollout_schedule: expected (start epoch, end epoch >= start, min k >= 1, "
+                f"max k >= 1), got {self.rollout_schedule}"
+            )
+        if self.env_buffer_capacity < self.init_exploration_steps:
+            raise ValueError(
+                f"env_capacity: {self.env_buffer_capacity} cannot hold the "
+                f"{self.init_exploration_steps} exploration steps"
+            )
+        if self.rollout_batch_size > self.model_capacity:
+            raise ValueError("rollout_batch_size exceeds the model buffer capacity")
+        self.ensemble.validate()
+        self.sac.validate()
+        return self
+
+    # --- (de)serialisation ------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> MBPOConfig:
+        d = dict(d)
+        d["ensemble"] = _build(EnsembleConfig, d.get("ensemble", {}))
+        d["sac"] = _build(SACConfig, d.get("sac", {}))
+        d["env_options"] = tuple(tuple(p) for p in d.get("env_options", ()))
+        d["rollout_schedule"] = tuple(d.get("rollout_schedule", cls.rollout_schedule))
+        return _build(cls, d)
+
+
+def _build(cls: type, d: dict[str, Any]) -> Any:
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown field(s) {unknown}; valid: {sorted(names)}")
+    # JSON turns tuples into lists; configs must stay hashable
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def _coerce(value: str, current: Any) -> Any:
+    """Parses a CLI override string to the type of the field's current value."""
+    if isinstance(current, bool):
+        if value.lower() in ("1", "true", "yes"):
+            return True
+        if value.lower() in ("0", "false", "no"):
+            return False
+        raise ValueError(f"expected a boolean, got {value!r}")
+    if isinstance(current, int):
+        return int(float(value)) if "e" in value.lower() else int(value)
+    if isinstance(current, float):
+        return float(value)
+    if isinstance(current, tuple) or current is None:
+        parsed = json.loads(value) if value.strip()[:1] in "[({" else value
+        if isinstance(parsed, list):
+            return tuple(tuple(x) if isinstance(x, list) else x for x in parsed)
+        if current is None:
+            try:
+                return json.loads(value)
+            except json.JSONDecodeError:
+                return value
+        return parsed
+    return value
+
+
+def override(config: MBPOConfig, assignments: list[str]) -> MBPOConfig:
+    """Applies `field=value` / `ensemble.field=value` / `sac.field=value` overrides.
+
+    Raises:
+        ValueError: unknown field (the message lists the valid ones) or a malformed value.
+    """
+    for item in assignments:
+        if "=" not in item:
+            raise ValueError(f"override {item!r}: expected FIELD=VALUE")
+        path, value = item.split("=", 1)
+        parts = path.strip().split(".")
+        if len(parts) == 1:
+            config = _replace(config, parts[0], value)
+        elif len(parts) == 2 and parts[0] in ("ensemble", "sac"):
+            sub = _replace(getattr(config, parts[0]), parts[1], value)
+            config = dataclasses.replace(config, **{parts[0]: sub})
+        else:
+            raise ValueError(f"override {item!r}: fields are NAME, ensemble.NAME or sac.NAME")
+    return config
+
+
+def _replace(obj: Any, name: str, value: str) -> Any:
+    names = [f.name for f in dataclasses.fields(obj)]
+    if name not in names:
+        raise ValueError(f"unknown {type(obj).__name__} field {name!r}; valid: {names}")
+    try:
+        return dataclasses.replace(obj, **{name: _coerce(value, getattr(obj, name))})
+    except (ValueError, json.JSONDecodeError) as e:
+        raise ValueError(f"{type(obj).__name__}.{name}: {e}") from e
+
+
+# --- presets ---------------------------------------------------------------------------------
+def _hopper() -> MBPOConfig:
+    # MBPO Hopper: 7 members / 5 elites of 4x200, 100k rollouts every 250 steps, real ratio
+    # 0.05, G = 20, schedule [20, 150, 1, 15], target entropy -1.
+    return MBPOConfig(
+        env="hopper",
+        rollout_schedule=(20, 150, 1, 15),
+        num_sac_updates=20,
+        sac=SACConfig(target_entropy=-1.0),
+    )
+
+
+def _halfcheetah(env: str) -> MBPOConfig:
+    # MBPO HalfCheetah: k = 1 throughout, G = 40, target entropy -3, 400 epochs.
+    return MBPOConfig(
+        env=env,
+        rollout_schedule=(20, 100, 1, 1),
+        num_sac_updates=40,
+        total_steps=400_000,
+        sac=SACConfig(target_entropy=-3.0),
+    )
+
+
+def _cpu_quick(env: str) -> MBPOConfig:
+    # Minutes on a laptop CPU: tiny ensemble and rollouts, few updates; not paper quality.
+    return MBPOConfig(
+        env=env,
+        physics="fast",
+        steps_per_epoch=250,
+        init_exploration_steps=500,
+        model_train_freq=250,
+        rollout_batch_size=2_000,
+        num_sac_updates=5,
+        total_steps=2_000,
+        eval_episodes=5,
+        eval_every=2,
+        rollout_schedule=(1, 4, 1, 5),
+        ensemble=EnsembleConfig(
+            num_members=5, num_elites=3, hidden_sizes=(64, 64), max_epochs=20, weight_decays=None
+        ),
+        sac=SACConfig(hidden_sizes=(64, 64), batch_size=128),
+    )
+
+
+def _point_mass() -> MBPOConfig:
+    # The pure-JAX toy task: a fast end-to-end check of the whole loop.
+    return MBPOConfig(
+        env="point_mass",
+        episode_length=20,
+        steps_per_epoch=100,
+        init_exploration_steps=100,
+        model_train_freq=50,
+        rollout_batch_size=256,
+        num_sac_updates=4,
+        total_steps=1_000,
+        eval_episodes=16,
+        eval_every=1,
+        real_ratio=0.1,
+        rollout_schedule=(0, 2, 1, 3),
+        ensemble=EnsembleConfig(
+            num_members=3, num_elites=2, hidden_sizes=(32, 32), max_epochs=30, weight_decays=None
+        ),
+        sac=SACConfig(hidden_sizes=(32, 32), batch_size=64),
+    )
+
+
+PRESETS = {
+    "hopper": _hopper,
+    "halfcheetah": lambda: _halfcheetah("halfcheetah"),
+    "halfcheetah_flip": lambda: _halfcheetah("halfcheetah_flip"),
+    "ohob_cube": lambda: dataclasses.replace(
+        _hopper(),
+        env="ohob_cube",
+        rollout_schedule=(1, 20, 1, 5),
+        total_steps=20_000,
+        init_exploration_steps=2_000,
+        sac=SACConfig(),
+    ),
+    "point_mass": _point_mass,
+    "hopper-cpu-quick": lambda: _cpu_quick("hopper"),
+}
+
+
+def preset(name: str) -> MBPOConfig:
+    """The preset configuration `name`; raises ValueError listing the valid names."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid: {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]()

@@ -1,0 +1,398 @@
+"""MBPO as one compiled training epoch, vmapped over seeds (Janner et al. 2019, Algorithm 2).
+
+One epoch is a `lax.scan` over environment steps. Each step:
+
+1. every `model_train_freq` transitions (after the random exploration phase): fit the ensemble
+   to convergence on D_env and refill D_model with branched rollouts (`rollout.py`);
+2. act in the environment with the policy (uniform random during exploration), insert into D_env;
+3. G SAC updates on batches mixing `real_ratio` of D_env with D_model.
+
+Seeds: every per-seed leaf of `TrainState.seeds` has a leading [S] axis and the per-seed work is
+`vmap`ped, while the step counter is shared. Keeping the counter unbatched keeps the `lax.cond`s
+on it real branches under vmap (a batched predicate would turn them into selects that run both
+sides), so S seeds cost one program and one model fit per fit step, not S x both branches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+from brax.envs.wrappers.training import VmapWrapper
+from flax import struct
+
+import envs
+from mbpo_jax import replay
+from mbpo_jax.config import MBPOConfig
+from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleState
+from mbpo_jax.replay import ReplayBuffer
+from mbpo_jax.rollout import branched_rollout, rollout_length
+from mbpo_jax.sac import SAC, SACState
+from mbpo_jax.types import Transition
+
+Metrics = dict[str, jax.Array]
+
+
+@struct.dataclass
+class SeedState:
+    """Everything one seed carries between steps (leaves get a leading [S] axis in TrainState).
+
+    Attributes:
+        env_state: batched brax State of the `num_envs` training environments.
+        env_buffer: D_env, real transitions.
+        model_buffer: D_model, branched-rollout transitions.
+        model: ensemble parameters, optimiser, normaliser and elites.
+        sac: SAC parameters, targets, temperature and optimisers.
+        key: this seed's PRNG key.
+        episode_return: [num_envs] return of the running training episodes.
+    """
+
+    env_state: State
+    env_buffer: ReplayBuffer
+    model_buffer: ReplayBuffer
+    model: EnsembleState
+    sac: SACState
+    key: jax.Array
+    episode_return: jax.Array
+
+
+@struct.dataclass
+class TrainState:
+    """The whole run: per-seed states plus counters shared by all seeds.
+
+    Attributes:
+        seeds: SeedState with a leading [S] axis on every leaf.
+        step: int32 scalar, vectorised environment steps taken (transitions = step * num_envs).
+        epoch: int32 scalar, epochs completed.
+    """
+
+    seeds: SeedState
+    step: jax.Array
+    epoch: jax.Array
+
+    @property
+    def num_seeds(self) -> int:
+        return int(self.seeds.key.shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class MBPO:
+    """The MBPO algorithm for one configuration; hashable, so its methods jit with it static.
+
+    Usage:
+        algo = MBPO(preset("hopper").validate())
+        state = algo.init(seeds=[0, 1, 2, 3])
+        state, metrics = algo.train_epoch(state)      # one compiled call per epoch
+        returns = algo.evaluate(state, key)           # [S, eval_episodes]
+    """
+
+    config: MBPOConfig
+
+    # --- components (built once, cached on the instance) -------------------------------
+    @functools.cached_property
+    def env(self) -> Env:
+        options = dict(self.config.env_options)
+        options.setdefault("physics", self.config.physics)
+        return envs.make(self.config.env, **options)
+
+    @functools.cached_property
+    def train_env(self) -> Env:
+        return envs.wrap_for_training(self.env, self.config.episode_length)
+
+    @functools.cached_property
+    def model(self) -> DynamicsEnsemble:
+        return DynamicsEnsemble(
+            self.config.ensemble, self.env.observation_size, self.env.action_size
+        )
+
+    @functools.cached_property
+    def sac(self) -> SAC:
+        return SAC(self.config.sac, self.env.observation_size, self.env.action_size)
+
+    @property
+    def steps_per_call(self) -> int:
+        return self.config.steps_per_epoch // self.config.num_envs
+
+    # --- init ----------------------------------------------------------------------------
+    def init(self, seeds: int | Sequence[int] = 1) -> TrainState:
+        """Builds the train state for the given seeds (an int S means seeds 0..S-1).
+
+        Seed s uses `jax.random.PRNGKey(s)`, so seed 0 of a vmapped run equals a single-seed run.
+        """
+        seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+        if not seeds:
+            raise ValueError("at least one seed is needed")
+        keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+        return TrainState(seeds=self._init_seeds(keys), step=jnp.int32(0), epoch=jnp.int32(0))
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def _init_seeds(self, keys: jax.Array) -> SeedState:
+        return jax.vmap(self._init_seed)(keys)
+
+    def _init_seed(self, key: jax.Array) -> SeedState:
+        cfg = self.config
+        key, key_env, key_model, key_sac = jax.random.split(key, 4)
+        env_state = self.train_env.reset(jax.random.split(key_env, cfg.num_envs))
+        obs_size, act_size = self.env.observation_size, self.env.action_size
+        example = Transition(
+            obs=jnp.zeros(obs_size),
+            action=jnp.zeros(act_size),
+            reward=jnp.float32(0),
+            next_obs=jnp.zeros(obs_size),
+            terminal=jnp.float32(0),
+        )
+        return SeedState(
+            env_state=env_state,
+            env_buffer=replay.init(example, cfg.env_buffer_capacity),
+            model_buffer=replay.init(example, cfg.model_capacity),
+            model=self.model.init(key_model),
+            sac=self.sac.init(key_sac),
+            key=key,
+            episode_return=jnp.zeros(cfg.num_envs),
+        )
+
+    # --- the three phases of a step (per seed) ---------------------------------------------
+    def _model_phase(self, s: SeedState, k: jax.Array) -> tuple[SeedState, Metrics]:
+        """Algorithm 2 lines 3 and 6-9: fit the ensemble, refill D_model with k-step rollouts."""
+        key, key_fit, key_roll = jax.random.split(s.key, 3)
+        model_state, fit_metrics = self.model.fit(s.model, s.env_buffer, key_fit)
+        model_buffer, roll = branched_rollout(
+            self.model,
+            model_state,
+            self.sac,
+            s.sac.policy_params,
+            s.env_buffer,
+            s.model_buffer,
+            self.env.termination_fn,
+            key_roll,
+            batch_size=self.config.rollout_batch_size,
+            length=k,
+        )
+        metrics = {f"model/{n}": _scalar(v) for n, v in _as_dict(fit_metrics).items()}
+        metrics.update({f"rollout/{n}": _scalar(v) for n, v in roll._asdict().items()})
+        s = s.replace(model=model_state, model_buffer=model_buffer, key=key)
+        return s, metrics
+
+    def _env_phase(self, s: SeedState, explore: jax.Array) -> tuple[SeedState, Metrics]:
+        """Algorithm 2 lines 4-5: one step of every training environment into D_env."""
+        key, key_act, key_rand = jax.random.split(s.key, 3)
+        obs = s.env_state.obs
+        policy_action = self.sac.act(s.sac.policy_params, obs, key_act, False)
+        random_action = jax.random.uniform(key_rand, policy_action.shape, minval=-1, maxval=1)
+        action = jnp.where(explore, random_action, policy_action)
+        nstate = self.train_env.step(s.env_state, action)
+        done = nstate.done
+        terminal = done * (1.0 - nstate.info["truncation"])
+        transition = Transition(obs, action, nstate.reward, nstate.info["final_obs"], terminal)
+        ep_return = s.episode_return + nstate.reward
+        metrics = {
+            "train/return_sum": jnp.sum(jnp.where(done > 0, ep_return, 0.0)),
+            "train/episodes": jnp.sum(done),
+        }
+        s = s.replace(
+            env_state=nstate,
+            env_buffer=replay.insert(s.env_buffer, transition),
+            episode_return=jnp.where(done > 0, 0.0, ep_return),
+            key=key,
+        )
+        return s, metrics
+
+    def sac_batches(self, s: SeedState, key: jax.Array) -> Transition:
+        """G batches [G, B, ...], each `real_ratio` from D_env and the rest from D_model."""
+        cfg = self.config
+        g, b, n_real = cfg.num_sac_updates, cfg.sac.batch_size, cfg.sac_real_batch
+        key_real, key_model = jax.random.split(key)
+        real = replay.sample(s.env_buffer, key_real, g * n_real)
+        fake = replay.sample(s.model_buffer, key_model, g * (b - n_real))
+        return jax.tree.map(
+            lambda r, f: jnp.concatenate(
+                [r.reshape(g, n_real, *r.shape[1:]), f.reshape(g, b - n_real, *f.shape[1:])],
+                axis=1,
+            ),
+            real,
+            fake,
+        )
+
+    def _sac_phase(self, s: SeedState) -> tuple[SeedState, Metrics]:
+        """Algorithm 2 lines 10-12: G SAC updates on mixed real/model batches."""
+        key, key_batch, key_update = jax.random.split(s.key, 3)
+        batches = self.sac_batches(s, key_batch)
+        sac_state, sac_metrics = self.sac.update_many(s.sac, batches, key_update)
+        metrics = {f"sac/{n}": _scalar(v) for n, v in _as_dict(sac_metrics).items()}
+        return s.replace(sac=sac_state, key=key), metrics
+
+    # --- the compiled epoch --------------------------------------------------------------------
+    def train_epoch(self, state: TrainState) -> tuple[TrainState, Metrics]:
+        """Runs one epoch (`steps_per_epoch` transitions per seed) as a single compiled call.
+
+        The input state's buffers are donated (they are large); use the returned state.
+
+        Returns:
+            The new state and per-seed epoch metrics, each of shape [S].
+        """
+        return self._train_epoch_jit(state)
+
+    @functools.cached_property
+    def _train_epoch_jit(self):
+        return jax.jit(self._train_epoch, donate_argnums=0)
+
+    def _train_epoch(self, state: TrainState) -> tuple[TrainState, Metrics]:
+        cfg = self.config
+        vmap_seeds = functools.partial(jax.vmap, in_axes=(0, None))
+
+        def step_fn(carry, _):
+            seeds, step = carry
+            transitions = step * cfg.num_envs
+            explore = transitions < cfg.init_exploration_steps
+            learned = transitions - cfg.init_exploration_steps
+            fit_now = (~explore) & (learned % cfg.model_train_freq == 0)
+            k = rollout_length(cfg.rollout_schedule, learned // cfg.steps_per_epoch)
+            seeds, model_m = _cond(fit_now, vmap_seeds(self._model_phase), seeds, k)
+            seeds, env_m = vmap_seeds(self._env_phase)(seeds, explore)
+            seeds, sac_m = _cond(~explore, jax.vmap(self._sac_phase), seeds)
+            flags = {"fit": fit_now.astype(jnp.float32), "learn": (~explore).astype(jnp.float32)}
+            return (seeds, step + 1), (model_m, env_m, sac_m, flags)
+
+        (seeds, step), (model_m, env_m, sac_m, flags) = jax.lax.scan(
+            step_fn, (state.seeds, state.step), None, length=self.steps_per_call
+        )
+        metrics = _masked_mean(model_m, flags["fit"])
+        metrics.update(_masked_mean(sac_m, flags["learn"]))
+        episodes = env_m["train/episodes"].sum(0)
+        metrics["train/episodes"] = episodes
+        metrics["train/return"] = jnp.where(
+            episodes > 0, env_m["train/return_sum"].sum(0) / jnp.maximum(episodes, 1), jnp.nan
+        )
+        metrics["buffer/env_size"] = seeds.env_buffer.size.astype(jnp.float32)
+        metrics["buffer/model_size"] = seeds.model_buffer.size.astype(jnp.float32)
+        metrics["model/fits"] = jnp.broadcast_to(flags["fit"].sum(), episodes.shape)
+        new_state = TrainState(seeds=seeds, step=step, epoch=state.epoch + 1)
+        return new_state, metrics
+
+    # --- evaluation ----------------------------------------------------------------------
+    def evaluate(self, state: TrainState, key: jax.Array) -> jax.Array:
+        """Returns of `eval_episodes` parallel deterministic test episodes per seed, [S, N]."""
+        return self._evaluate_jit(state.seeds.sac.policy_params, key)
+
+    @functools.cached_property
+    def _evaluate_jit(self):
+        return jax.jit(self._evaluate)
+
+    def _evaluate(self, policy_params: Any, key: jax.Array) -> jax.Array:
+        cfg = self.config
+        env = VmapWrapper(self.env)
+        num_seeds = jax.tree.leaves(policy_params)[0].shape[0]
+        keys = jax.random.split(key, num_seeds * cfg.eval_episodes)
+        keys = keys.reshape(num_seeds, cfg.eval_episodes, -1)
+        env_state = jax.vmap(env.reset)(keys)
+        act = jax.vmap(lambda p, o: self.sac.act(p, o, key, True))
+        step = jax.vmap(env.step)
+
+        def cond(carry):
+            t, _, alive, _ = carry
+            return (t < cfg.episode_length) & jnp.any(alive)
+
+        def body(carry):
+            t, st, alive, ret = carry
+            st = step(st, act(policy_params, st.obs))
+            ret = ret + jnp.where(alive, st.reward, 0.0)
+            return t + 1, st, alive & (st.done == 0), ret
+
+        alive = jnp.ones((num_seeds, cfg.eval_episodes), bool)
+        carry = (jnp.int32(0), env_state, alive, jnp.zeros_like(alive, jnp.float32))
+        return jax.lax.while_loop(cond, body, carry)[3]
+
+    # --- component timing (for the epoch's time split; host-side, between epochs) -------------
+    def profile_components(self, state: TrainState, repeats: int = 3) -> dict[str, float]:
+        """Seconds per call of each phase, compiled separately, on a copy of `state`.
+
+        The fused epoch cannot be timed from inside; this measures the same per-seed functions
+        (vmapped over the same seeds) so an epoch's wall-clock can be split into environment,
+        model fitting, rollouts and SAC updates. The input state is not modified.
+        """
+        cfg = self.config
+        seeds = jax.tree.map(jnp.copy, state.seeds)
+        learned = jnp.maximum(state.step * cfg.num_envs - cfg.init_exploration_steps, 0)
+        k = rollout_length(cfg.rollout_schedule, learned // cfg.steps_per_epoch)
+
+        def fit_only(s):
+            key, sub = jax.random.split(s.key)
+            model_state, _ = self.model.fit(s.model, s.env_buffer, sub)
+            return s.replace(model=model_state, key=key)
+
+        def rollout_only(s, k):
+            buf, _ = branched_rollout(
+                self.model, s.model, self.sac, s.sac.policy_params, s.env_buffer,
+                s.model_buffer, self.env.termination_fn, s.key,
+                batch_size=cfg.rollout_batch_size, length=k,
+            )  # fmt: skip
+            return s.replace(model_buffer=buf)
+
+        def env_steps(s):
+            def body(s, _):
+                return self._env_phase(s, jnp.bool_(False))[0], None
+
+            return jax.lax.scan(body, s, None, length=self.steps_per_call)[0]
+
+        fns = {
+            "env": (jax.jit(jax.vmap(env_steps)), ()),
+            "model_fit": (jax.jit(jax.vmap(fit_only)), ()),
+            "rollout": (jax.jit(jax.vmap(rollout_only, in_axes=(0, None))), (k,)),
+            "sac": (jax.jit(jax.vmap(lambda s: self._sac_phase(s)[0])), ()),
+        }
+        out = {}
+        for name, (fn, extra) in fns.items():
+            jax.block_until_ready(fn(seeds, *extra))
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                jax.block_until_ready(fn(seeds, *extra))
+            out[name] = (time.perf_counter() - t0) / repeats
+        return out
+
+    def epoch_time_split(self, per_call: dict[str, float]) -> dict[str, float]:
+        """Seconds an epoch spends in each phase, from `profile_components` per-call times."""
+        fits = self.config.fits_per_epoch
+        return {
+            "env": per_call["env"],
+            "model_fit": per_call["model_fit"] * fits,
+            "rollout": per_call["rollout"] * fits,
+            "sac": per_call["sac"] * self.steps_per_call,
+        }
+
+
+# --- helpers --------------------------------------------------------------------------------------
+def _as_dict(metrics: Any) -> dict[str, jax.Array]:
+    if isinstance(metrics, dict):
+        return metrics
+    if hasattr(metrics, "_asdict"):
+        return metrics._asdict()
+    if dataclasses.is_dataclass(metrics):
+        return {f.name: getattr(metrics, f.name) for f in dataclasses.fields(metrics)}
+    raise TypeError(f"cannot read metrics of type {type(metrics).__name__}")
+
+
+def _scalar(x: jax.Array) -> jax.Array:
+    """Reduces a per-member / per-update metric to one float per seed."""
+    return jnp.mean(jnp.asarray(x, jnp.float32))
+
+
+def _cond(pred: jax.Array, fn, seeds: SeedState, *args):
+    """`lax.cond(pred, fn, skip)`, the skip branch returning zero metrics of fn's structure."""
+    _, metrics_shape = jax.eval_shape(fn, seeds, *args)
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metrics_shape)
+    return jax.lax.cond(pred, fn, lambda s, *_: (s, zeros), seeds, *args)
+
+
+def _masked_mean(metrics: Metrics, mask: jax.Array) -> Metrics:
+    """Mean over the scanned steps [T, S] where mask [T] is set; NaN where it never was."""
+    n = mask.sum()
+    return {
+        k: jnp.where(n > 0, jnp.einsum("t,t...->...", mask, v) / jnp.maximum(n, 1), jnp.nan)
+        for k, v in metrics.items()
+    }

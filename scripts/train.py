@@ -1,0 +1,211 @@
+"""`mbpo-train`: run MBPO (or resume a run) and write config.json, metrics.jsonl, checkpoints.
+
+    mbpo-train --env hopper --seeds 4 --total-steps 125000 --out runs/hopper
+    mbpo-train --preset hopper-cpu-quick --out runs/quick --set sac.learning_rate=1e-3
+    mbpo-train --resume runs/hopper --total-steps 200000
+
+Host work (evaluation, logging, checkpoints, the progress bar) happens between the compiled
+epochs only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'4' -> [0, 1, 2, 3]; '3,7' -> [3, 7]."""
+    try:
+        if "," in text:
+            return [int(s) for s in text.split(",") if s.strip()]
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds: expected N or a,b,c, got {text!r}") from None
+    if n <= 0:
+        raise argparse.ArgumentTypeError(f"--seeds: need at least one seed, got {n}")
+    return list(range(n))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mbpo-train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", help="environment (default: the preset's)")
+    p.add_argument("--preset", help="configuration preset (default: the env's name)")
+    p.add_argument("--seeds", type=parse_seeds, default=[0], help="N or a,b,c (default 1)")
+    p.add_argument("--total-steps", type=int, help="environment steps per seed")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a config field, e.g. num_sac_updates=10 or ensemble.num_members=5",
+    )
+    p.add_argument("--out", help="run directory (config.json, metrics.jsonl, checkpoints/)")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
+    p.add_argument("--checkpoint-every", type=int, default=10, help="epochs (0: only at end)")
+    p.add_argument(
+        "--profile-every", type=int, default=0, help="epochs between time-split profiles (0: off)"
+    )
+    p.add_argument("--eval-seed", type=int, default=12345)
+    p.add_argument("--no-progress", action="store_true", help="plain log lines, no bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, TypeError) as e:
+        # configuration errors: one clear line, not a traceback from inside JAX
+        print(f"mbpo-train: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _resolve_config(args):
+    from mbpo_jax import checkpoint
+    from mbpo_jax.config import MBPOConfig, override, preset
+
+    if args.resume:
+        saved = checkpoint.read_config(args.resume)
+        run_info = saved.pop("run", {})
+        config = MBPOConfig.from_dict(saved)
+        if args.env or args.preset or args.overrides:
+            raise ValueError(
+                "--resume takes the saved configuration; only --total-steps may change"
+            )
+        seeds = run_info.get("seeds", [0])
+        out = args.resume
+    else:
+        name = args.preset or args.env or "hopper"
+        config = preset(name)
+        if args.env:
+            config = dataclasses.replace(config, env=args.env)
+        config = override(config, args.overrides)
+        seeds = args.seeds
+        out = args.out
+    if args.total_steps is not None:
+        config = dataclasses.replace(config, total_steps=args.total_steps)
+    return config.validate(), seeds, out
+
+
+def run(args) -> int:
+    from mbpo_jax import checkpoint
+    from mbpo_jax.logger import JsonlWriter
+    from mbpo_jax.mbpo import MBPO
+
+    config, seeds, out = _resolve_config(args)
+    if out is None:
+        raise ValueError("--out DIR is required (or --resume DIR)")
+    algo = MBPO(config)
+    num_epochs = math.ceil(config.total_steps / config.steps_per_epoch)
+    ckpt_dir = os.path.join(out, "checkpoints")
+
+    t0 = time.perf_counter()
+    state = algo.init(seeds)
+    start_epoch = 0
+    if args.resume:
+        start_epoch, state = checkpoint.restore(ckpt_dir, state)
+        if start_epoch >= num_epochs:
+            print(f"run in {out} already has {start_epoch} epochs; raise --total-steps to extend")
+            return 0
+    else:
+        if os.path.exists(os.path.join(out, "metrics.jsonl")):
+            raise ValueError(f"{out} already holds a run; use --resume {out} or another --out")
+        record = config.to_dict()
+        record["run"] = {"seeds": seeds}
+        checkpoint.write_config(out, record)
+    compiled = jax.jit(algo._train_epoch, donate_argnums=0).lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    print(
+        f"mbpo-train: {config.env}, {len(seeds)} seed(s), {num_epochs} epochs of "
+        f"{config.steps_per_epoch} steps; init+compile {compile_s:.1f}s on {jax.devices()[0]}"
+    )
+
+    writer = JsonlWriter(os.path.join(out, "metrics.jsonl"), append=bool(args.resume))
+    progress = _Progress(num_epochs, start_epoch, disable=args.no_progress)
+    split = None
+    try:
+        for epoch in range(start_epoch, num_epochs):
+            t_epoch = time.perf_counter()
+            state, metrics = compiled(state)
+            metrics = jax.device_get(metrics)
+            epoch_s = time.perf_counter() - t_epoch
+            record = {
+                "epoch": epoch + 1,
+                "env_steps": (epoch + 1) * config.steps_per_epoch,
+                "time/epoch": epoch_s,
+                **metrics,
+            }
+            if epoch == start_epoch:
+                record["time/compile"] = compile_s
+            if (epoch + 1) % config.eval_every == 0 or epoch + 1 == num_epochs:
+                t_eval = time.perf_counter()
+                key = jax.random.fold_in(jax.random.PRNGKey(args.eval_seed), epoch + 1)
+                returns = np.asarray(algo.evaluate(state, key))
+                record["eval/return_mean"] = returns.mean(axis=1)
+                record["eval/return_std"] = returns.std(axis=1)
+                record["time/eval"] = time.perf_counter() - t_eval
+            if args.profile_every and (epoch + 1 - start_epoch) % args.profile_every == 0:
+                split = algo.epoch_time_split(algo.profile_components(state))
+            if split is not None:
+                record.update({f"time/split/{k}": v for k, v in split.items()})
+            writer.write(record)
+            progress.update(record, config.steps_per_epoch * len(seeds) / epoch_s)
+            done = epoch + 1 == num_epochs
+            if done or (args.checkpoint_every and (epoch + 1) % args.checkpoint_every == 0):
+                checkpoint.save(ckpt_dir, epoch + 1, state)
+    finally:
+        progress.close()
+        writer.close()
+    total = time.perf_counter() - t0
+    print(f"mbpo-train: done in {total:.1f}s; outputs in {out}")
+    return 0
+
+
+class _Progress:
+    """A rich progress bar with the latest eval return and throughput, or plain lines."""
+
+    def __init__(self, total: int, start: int, disable: bool):
+        self._bar = None
+        self._ret = float("nan")
+        if not disable and sys.stdout.isatty():
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+            from rich.progress import TimeElapsedColumn
+
+            self._bar = Progress(
+                TextColumn("epoch"),
+                MofNCompleteColumn(),
+                BarColumn(),
+                TextColumn("{task.fields[info]}"),
+                TimeElapsedColumn(),
+            )
+            self._task = self._bar.add_task("mbpo", total=total, completed=start, info="")
+            self._bar.start()
+
+    def update(self, record: dict, steps_per_s: float) -> None:
+        if "eval/return_mean" in record:
+            self._ret = float(np.mean(record["eval/return_mean"]))
+        info = (
+            f"steps {record['env_steps']}  return {self._ret:8.1f}  "
+            f"{steps_per_s:7.0f} steps/s  {record['time/epoch']:.2f}s/epoch"
+        )
+        if self._bar is not None:
+            self._bar.update(self._task, advance=1, info=info)
+        else:
+            print(f"epoch {record['epoch']:4d}  {info}", flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,82 @@
+import dataclasses
+import json
+
+import pytest
+
+from mbpo_jax.config import PRESETS, MBPOConfig, override, preset
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_validate(name):
+    cfg = preset(name).validate()
+    assert cfg.model_capacity >= cfg.rollout_batch_size
+
+
+def test_hopper_preset_is_mbpo_defaults():
+    cfg = preset("hopper")
+    assert (cfg.ensemble.num_members, cfg.ensemble.num_elites) == (7, 5)
+    assert cfg.ensemble.hidden_sizes == (200, 200, 200, 200)
+    assert (cfg.rollout_batch_size, cfg.model_train_freq, cfg.num_sac_updates) == (100_000, 250, 20)
+    assert cfg.real_ratio == 0.05 and cfg.rollout_schedule == (20, 150, 1, 15)
+    assert cfg.sac.hidden_sizes == (256, 256) and cfg.sac.batch_size == 256
+    assert cfg.sac.learning_rate == 3e-4 and cfg.sac.target_entropy == -1.0
+    # D_model holds one epoch of rollouts at the longest k: 100k * 15 * 4 fits
+    assert cfg.model_capacity == 100_000 * 15 * 4
+    assert cfg.sac_real_batch == 13
+
+
+def test_unknown_preset_lists_valid():
+    with pytest.raises(ValueError, match="valid: .*hopper"):
+        preset("hoper")
+
+
+def test_override_types_and_nested():
+    cfg = override(
+        preset("hopper"),
+        ["num_sac_updates=10", "real_ratio=0.1", "ensemble.hidden_sizes=[64,64]",
+         "sac.learning_rate=1e-3", "rollout_schedule=[1,2,1,3]", "total_steps=1e4"],
+    )  # fmt: skip
+    assert cfg.num_sac_updates == 10 and cfg.real_ratio == 0.1
+    assert cfg.ensemble.hidden_sizes == (64, 64) and cfg.sac.learning_rate == 1e-3
+    assert cfg.rollout_schedule == (1, 2, 1, 3) and cfg.total_steps == 10_000
+    hash(cfg)  # still usable as a static jit argument
+
+
+@pytest.mark.parametrize(
+    "item, message",
+    [
+        ("bogus=1", "unknown MBPOConfig field 'bogus'"),
+        ("sac.bogus=1", "unknown SACConfig field 'bogus'"),
+        ("num_sac_updates=ten", "num_sac_updates"),
+        ("noequals", "expected FIELD=VALUE"),
+        ("a.b.c=1", "fields are NAME"),
+    ],
+)
+def test_bad_overrides(item, message):
+    with pytest.raises(ValueError, match=message):
+        override(preset("hopper"), [item])
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"env": "nope"}, "unknown environment"),
+        ({"real_ratio": 1.5}, "real_ratio"),
+        ({"num_envs": 3}, "not a multiple of num_envs"),
+        ({"model_train_freq": 300}, "does not divide"),
+        ({"rollout_schedule": (5, 1, 1, 3)}, "rollout_schedule"),
+        ({"steps_per_epoch": 0}, "steps_per_epoch"),
+        ({"env_capacity": 10}, "env_capacity"),
+    ],
+)
+def test_validate_names_the_field(changes, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(preset("hopper"), **changes).validate()
+
+
+def test_json_round_trip():
+    cfg = override(preset("hopper"), ['env_options=[["reset_noise_scale", 0.01]]'])
+    back = MBPOConfig.from_dict(json.loads(cfg.to_json()))
+    assert back == cfg and hash(back) == hash(cfg)
+    with pytest.raises(ValueError, match="unknown field"):
+        MBPOConfig.from_dict({**cfg.to_dict(), "nonsense": 1})

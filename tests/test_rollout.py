@@ -1,0 +1,104 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbpo_jax import replay
+from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
+from mbpo_jax.rollout import branched_rollout, rollout_length
+from mbpo_jax.sac import SAC, SACConfig
+from mbpo_jax.types import Transition
+
+
+@pytest.mark.parametrize(
+    "schedule, epoch, expected",
+    [
+        ((20, 150, 1, 15), 0, 1),
+        ((20, 150, 1, 15), 20, 1),
+        ((20, 150, 1, 15), 85, 8),  # 1 + 65/130 * 14 = 8.0
+        ((20, 150, 1, 15), 149, 14),
+        ((20, 150, 1, 15), 150, 15),
+        ((20, 150, 1, 15), 400, 15),
+        ((20, 100, 1, 1), 50, 1),
+        ((0, 0, 5, 5), 0, 5),
+    ],
+)
+def test_rollout_length_schedule(schedule, epoch, expected):
+    start, end, k0, k1 = schedule
+    ref = int(np.floor(k0 + np.clip((epoch - start) / max(end - start, 1), 0, 1) * (k1 - k0)))
+    assert ref == expected
+    assert int(jax.jit(rollout_length, static_argnums=0)(schedule, jnp.int32(epoch))) == expected
+
+
+def _setup(batch=16, obs=2, act=1):
+    model = DynamicsEnsemble(
+        EnsembleConfig(num_members=3, num_elites=2, hidden_sizes=(8,), weight_decays=None), obs, act
+    )
+    sac = SAC(SACConfig(hidden_sizes=(8,)), obs, act)
+    example = Transition(jnp.zeros(obs), jnp.zeros(act), jnp.float32(0), jnp.zeros(obs),
+                         jnp.float32(0))  # fmt: skip
+    env_buf = replay.init(example, 64)
+    data = jax.random.normal(jax.random.PRNGKey(0), (64, obs))
+    env_buf = replay.insert(
+        env_buf, Transition(data, jnp.zeros((64, act)), jnp.zeros(64), data, jnp.zeros(64))
+    )
+    model_buf = replay.init(example, 1000)
+    key = jax.random.PRNGKey(1)
+    return model, model.init(key), sac, sac.init(key), env_buf, model_buf
+
+
+def _run(term_fn, k, batch=16):
+    model, ms, sac, ss, env_buf, model_buf = _setup(batch)
+    fn = jax.jit(
+        lambda eb, mb, k: branched_rollout(
+            model, ms, sac, ss.policy_params, eb, mb, term_fn, jax.random.PRNGKey(2),
+            batch_size=batch, length=k,
+        )
+    )  # fmt: skip
+    return fn(env_buf, model_buf, jnp.int32(k))
+
+
+def test_rollout_fills_batch_times_k_without_termination():
+    never = lambda o, a, n: jnp.zeros(n.shape[:-1], bool)
+    buf, m = _run(never, 3)
+    assert int(buf.size) == 16 * 3 and int(m.inserted) == 48 and int(m.length) == 3
+    assert float(m.terminated) == 0.0
+    # consecutive model steps chain: step i+1 starts where step i ended
+    np.testing.assert_allclose(buf.data.obs[16:32], buf.data.next_obs[:16], rtol=1e-6)
+    assert float(buf.data.terminal[:48].max()) == 0.0
+
+
+def test_rollout_stops_at_termination():
+    always = lambda o, a, n: jnp.ones(n.shape[:-1], bool)
+    buf, m = _run(always, 5)
+    # the terminating transition itself is kept (with terminal=1), nothing after it
+    assert int(buf.size) == 16 and float(m.terminated) == 1.0
+    np.testing.assert_array_equal(np.asarray(buf.data.terminal[:16]), 1.0)
+
+
+def test_rollout_partial_termination_counts():
+    # terminate samples whose first next-obs coordinate is positive
+    half = lambda o, a, n: n[..., 0] > 0
+    buf, m = _run(half, 4)
+    alive_steps = np.asarray(buf.data.terminal[: int(buf.size)])
+    assert int(m.inserted) == int(buf.size) < 16 * 4
+    # every terminated rollout contributes exactly one terminal row
+    assert int(alive_steps.sum()) == round(float(m.terminated) * 16)
+
+
+def test_changing_k_does_not_recompile():
+    never = lambda o, a, n: jnp.zeros(n.shape[:-1], bool)
+    model, ms, sac, ss, env_buf, model_buf = _setup()
+    traces = []
+
+    @jax.jit
+    def fn(mb, k):
+        traces.append(1)
+        return branched_rollout(
+            model, ms, sac, ss.policy_params, env_buf, mb, never, jax.random.PRNGKey(0),
+            batch_size=16, length=k,
+        )[0]  # fmt: skip
+
+    for k in (1, 2, 5):
+        model_buf = fn(model_buf, jnp.int32(k))
+    assert len(traces) == 1 and int(model_buf.size) == 16 * 8
