@@ -1,0 +1,71 @@
+"""Brax accepts the MJX environments unchanged: its training wrappers and its SAC agent.
+
+Cost note: every MJX step compile costs ~15-40 s on the 2-core CI CPU and `sac.train` compiles
+the env step three times (prefill, training epoch, evaluator). So the wrappers are checked on
+every env by *tracing* (`jax.eval_shape`, which runs Brax's wrapper code on abstract values
+without an XLA compile), and `sac.train` runs end to end on one env, HalfCheetah, whose Euler
+step is the cheapest to compile. Hopper and the flip task only differ from it in the
+observation/reward code, which the tracing check and tests/test_hopper.py cover.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+import pytest
+from brax.envs.wrappers import training as brax_training
+from brax.training.agents.sac import train as sac
+
+import envs
+
+MJX_ENVS = ["hopper", "halfcheetah", "halfcheetah_flip"]
+
+
+@pytest.mark.parametrize("name", MJX_ENVS)
+def test_brax_training_wrap_traces(name):
+    env = envs.make(name)
+    wrapped = brax_training.wrap(env, episode_length=10, action_repeat=1)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    state = jax.eval_shape(wrapped.reset, keys)
+    assert state.obs.shape == (4, env.observation_size)
+    actions = jax.ShapeDtypeStruct((4, env.action_size), np.float32)
+    nxt = jax.eval_shape(wrapped.step, state, actions)
+    assert nxt.obs.shape == (4, env.observation_size)
+    assert nxt.reward.shape == (4,) and nxt.done.shape == (4,)
+    assert "first_obs" in nxt.info and "truncation" in nxt.info
+
+
+def test_brax_registry_builds_our_envs():
+    from brax import envs as brax_envs
+
+    for name in MJX_ENVS:
+        env = brax_envs.get_environment(name)
+        assert isinstance(env, envs.MjxEnv)
+
+
+def test_brax_sac_runs_on_halfcheetah():
+    env = envs.make("halfcheetah")
+    metrics_seen = []
+    train = functools.partial(
+        sac.train,
+        num_timesteps=64,
+        episode_length=8,
+        num_envs=2,
+        num_eval_envs=2,
+        batch_size=8,
+        min_replay_size=16,
+        max_replay_size=256,
+        num_evals=2,
+        grad_updates_per_step=1,
+        progress_fn=lambda step, m: metrics_seen.append((step, dict(m))),
+    )
+    make_policy, params, _ = train(environment=env)
+    assert metrics_seen, "progress_fn was never called"
+    reward = float(metrics_seen[-1][1]["eval/episode_reward"])
+    assert np.isfinite(reward)
+    obs = jax.numpy.zeros((env.observation_size,))
+    action, _ = make_policy(params, deterministic=True)(obs, jax.random.PRNGKey(0))
+    assert action.shape == (env.action_size,)
+    assert np.all(np.abs(np.asarray(action)) <= 1.0)
