@@ -1,0 +1,182 @@
+"""Networks for SAC: MLP, member-batched (ensemble) MLP, tanh-Gaussian policy, twin Q.
+
+The twin Q functions are one `EnsembleMLP` whose parameters carry a leading member axis, so both
+critics run as batched matmuls (one kernel per layer for both) instead of two separate networks.
+SAC's fused update (`mbpo_jax.sac`) goes further and evaluates the online, stopped-gradient and
+target critics as one 6-member ensemble; that is why `EnsembleMLP` takes member-specific inputs.
+
+References:
+    Haarnoja et al. 2018a, "Soft Actor-Critic: Off-Policy Maximum Entropy Deep Reinforcement
+    Learning with a Stochastic Actor" (arXiv:1801.01290), App. C (tanh squashing, Eq. 21).
+    Haarnoja et al. 2018b, "Soft Actor-Critic Algorithms and Applications" (arXiv:1812.05905).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import linen as nn
+
+Activation = Callable[[jax.Array], jax.Array]
+
+_LOG_2 = float(jnp.log(2.0))
+_LOG_SQRT_2PI = 0.5 * float(jnp.log(2.0 * jnp.pi))
+
+
+class MLP(nn.Module):
+    """Fully connected network: hidden layers with `activation`, then a linear output layer.
+
+    Attributes:
+        hidden_sizes: widths of the hidden layers.
+        output_size: width of the output layer.
+        activation: nonlinearity after each hidden layer.
+    """
+
+    hidden_sizes: Sequence[int]
+    output_size: int
+    activation: Activation = nn.relu
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """[..., in] -> [..., output_size]."""
+        for i, width in enumerate(self.hidden_sizes):
+            x = self.activation(nn.Dense(width, name=f"hidden_{i}")(x))
+        return nn.Dense(self.output_size, name="out")(x)
+
+
+class EnsembleDense(nn.Module):
+    """`num_members` independent dense layers applied as one batched matmul.
+
+    Attributes:
+        features: output width.
+        num_members: size of the leading member axis of the kernel [M, in, out] and bias [M, out].
+    """
+
+    features: int
+    num_members: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """[M, ..., in] (one input per member) -> [M, ..., features]."""
+        kernel = self.param(
+            "kernel",
+            # batch_axis=0 so the fan-in is that of one member, not M times it.
+            nn.initializers.lecun_normal(batch_axis=(0,)),
+            (self.num_members, x.shape[-1], self.features),
+        )
+        bias = self.param("bias", nn.initializers.zeros, (self.num_members, self.features))
+        y = jnp.einsum("m...i,mio->m...o", x, kernel)
+        return y + bias.reshape((self.num_members,) + (1,) * (y.ndim - 2) + (self.features,))
+
+
+class EnsembleMLP(nn.Module):
+    """`num_members` independent MLPs with stacked parameters (leading axis M).
+
+    Attributes:
+        hidden_sizes: widths of the hidden layers.
+        output_size: width of the output layer.
+        num_members: number of members M.
+        activation: nonlinearity after each hidden layer.
+    """
+
+    hidden_sizes: Sequence[int]
+    output_size: int
+    num_members: int
+    activation: Activation = nn.relu
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """[M, ..., in] -> [M, ..., output_size]."""
+        for i, width in enumerate(self.hidden_sizes):
+            x = self.activation(EnsembleDense(width, self.num_members, name=f"hidden_{i}")(x))
+        return EnsembleDense(self.output_size, self.num_members, name="out")(x)
+
+
+class TwinQ(nn.Module):
+    """Clipped double-Q critics Q_1, Q_2 (Fujimoto et al. 2018; SAC 2018b, Sec. 6).
+
+    Parameters have a leading member axis of size `num_members` (2 for the twin critics); with
+    `num_members` = 2k the same module evaluates k stacked copies (e.g. online and target).
+
+    Attributes:
+        hidden_sizes: widths of the hidden layers.
+        num_members: number of critics (2).
+        activation: nonlinearity after each hidden layer.
+    """
+
+    hidden_sizes: Sequence[int]
+    num_members: int = 2
+    activation: Activation = nn.relu
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array, per_member: bool = False) -> jax.Array:
+        """Q values of every member.
+
+        Args:
+            obs: [..., O] shared by all members, or [M, ..., O] one per member (`per_member`).
+            action: [..., A] or [M, ..., A], same leading shape as `obs`.
+            per_member: whether the leading axis of the inputs is the member axis.
+
+        Returns:
+            [M, ...] Q values.
+        """
+        x = jnp.concatenate([obs, action], axis=-1)
+        if not per_member:
+            x = jnp.broadcast_to(x, (self.num_members, *x.shape))
+        q = EnsembleMLP(self.hidden_sizes, 1, self.num_members, self.activation, name="mlp")(x)
+        return q[..., 0]
+
+
+class TanhGaussianPolicy(nn.Module):
+    """Gaussian policy squashed by tanh, with a bounded log standard deviation.
+
+    The log-std is bounded smoothly, log_std = min + (max - min) * (tanh(z) + 1) / 2, so its
+    gradient never vanishes abruptly as with clipping.
+
+    Attributes:
+        hidden_sizes: widths of the hidden layers.
+        action_size: A.
+        log_std_min: lower bound of the log-std.
+        log_std_max: upper bound of the log-std.
+        activation: nonlinearity after each hidden layer.
+    """
+
+    hidden_sizes: Sequence[int]
+    action_size: int
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    activation: Activation = nn.relu
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """[..., O] -> (mean [..., A], log_std [..., A]) of the pre-tanh Gaussian."""
+        out = MLP(self.hidden_sizes, 2 * self.action_size, self.activation, name="mlp")(obs)
+        mean, z = jnp.split(out, 2, axis=-1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
+            jnp.tanh(z) + 1.0
+        )
+        return mean, log_std
+
+
+def tanh_gaussian_sample(
+    mean: jax.Array, log_std: jax.Array, noise: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised sample a = tanh(mean + std * noise) and its log-density.
+
+    log pi(a|s) = log N(u; mean, std) - sum_i log(1 - tanh(u_i)^2)   (2018a, App. C, Eq. 21),
+    with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) for numerical stability.
+
+    Args:
+        mean: [..., A] pre-tanh mean.
+        log_std: [..., A] pre-tanh log-std.
+        noise: [..., A] standard normal noise.
+
+    Returns:
+        (action [..., A] in (-1, 1), log_prob [...]).
+    """
+    u = mean + jnp.exp(log_std) * noise
+    gaussian = -0.5 * jnp.square(noise) - log_std - _LOG_SQRT_2PI
+    log_det = 2.0 * (_LOG_2 - u - jax.nn.softplus(-2.0 * u))
+    return jnp.tanh(u), jnp.sum(gaussian - log_det, axis=-1)

@@ -1,0 +1,88 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mbpo_jax.networks import (
+    MLP,
+    EnsembleDense,
+    EnsembleMLP,
+    TanhGaussianPolicy,
+    TwinQ,
+    tanh_gaussian_sample,
+)
+
+
+def test_mlp_shapes():
+    net = MLP((8, 8), 3)
+    p = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 5)))
+    assert net.apply(p, jnp.zeros((4, 6, 5))).shape == (4, 6, 3)
+
+
+def test_ensemble_dense_equals_per_member_matmul():
+    layer = EnsembleDense(4, 3)
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 7, 5))
+    p = layer.init(jax.random.PRNGKey(0), x)
+    y = layer.apply(p, x)
+    k, b = p["params"]["kernel"], p["params"]["bias"]
+    for m in range(3):
+        np.testing.assert_allclose(y[m], x[m] @ k[m] + b[m], rtol=1e-5, atol=1e-6)
+    # members are initialised independently, with the fan-in of one member
+    assert not np.allclose(k[0], k[1])
+    np.testing.assert_allclose(np.std(np.asarray(k)), np.sqrt(1 / 5), rtol=0.5)
+
+
+def test_ensemble_mlp_members_independent():
+    net = EnsembleMLP((6,), 2, num_members=2)
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 4, 3))
+    p = net.init(jax.random.PRNGKey(0), x)
+    y = net.apply(p, x)
+    x2 = x.at[1].set(0.0)
+    y2 = net.apply(p, x2)
+    np.testing.assert_allclose(y[0], y2[0])  # member 0 does not see member 1's input
+
+
+def test_twin_q_shared_and_per_member_inputs():
+    q = TwinQ((8,))
+    obs, act = jnp.ones((5, 3)), jnp.zeros((5, 2))
+    p = q.init(jax.random.PRNGKey(0), obs, act)
+    out = q.apply(p, obs, act)
+    assert out.shape == (2, 5)
+    assert not np.allclose(out[0], out[1])
+    out2 = q.apply(p, jnp.stack([obs, obs]), jnp.stack([act, act]), per_member=True)
+    np.testing.assert_allclose(out, out2, rtol=1e-6)
+    assert q.apply(p, obs[0], act[0]).shape == (2,)
+
+
+def test_policy_log_std_bounded():
+    pi = TanhGaussianPolicy((8,), 2, log_std_min=-3.0, log_std_max=1.0)
+    p = pi.init(jax.random.PRNGKey(0), jnp.zeros((1, 4)))
+    obs = 1e3 * jax.random.normal(jax.random.PRNGKey(1), (100, 4))
+    mean, log_std = pi.apply(p, obs)
+    assert mean.shape == log_std.shape == (100, 2)
+    assert float(log_std.min()) >= -3.0 and float(log_std.max()) <= 1.0
+
+
+def test_tanh_gaussian_log_prob_is_a_density():
+    """Integrate exp(log pi) over (-1, 1) numerically: the change of variables must be right."""
+    mean, log_std = jnp.array([[0.3]]), jnp.array([[-0.5]])
+    # a grid of pre-tanh values u, pushed through the sampler via noise = (u - mean) / std
+    u = jnp.linspace(-6.0, 6.0, 20001)[:, None]
+    noise = (u - mean) / jnp.exp(log_std)
+    a, logp = tanh_gaussian_sample(
+        jnp.broadcast_to(mean, u.shape), jnp.broadcast_to(log_std, u.shape), noise
+    )
+    np.testing.assert_allclose(a[:, 0], np.tanh(u[:, 0]), atol=1e-6)
+    total = np.trapezoid(np.exp(np.asarray(logp, np.float64)), np.asarray(a[:, 0], np.float64))
+    np.testing.assert_allclose(total, 1.0, atol=2e-3)
+    # stable formula agrees with the naive one where the naive one is accurate
+    naive = (
+        -0.5 * noise[:, 0] ** 2
+        - log_std[0, 0]
+        - 0.5 * np.log(2 * np.pi)
+        - np.log(1 - np.tanh(u[:, 0]) ** 2)
+    )
+    sel = np.abs(np.asarray(u[:, 0])) < 3
+    np.testing.assert_allclose(np.asarray(logp)[sel], np.asarray(naive)[sel], rtol=1e-4, atol=1e-4)
+    # far in the tail the stable formula stays finite
+    _, lp = tanh_gaussian_sample(jnp.array([[30.0]]), jnp.array([[-5.0]]), jnp.array([[0.0]]))
+    assert np.isfinite(float(lp[0]))
