@@ -1,0 +1,105 @@
+"""The MBRL loop of the planners (Algorithm 1 of the OHOB paper) on the toy point-mass."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbpo_jax.dynamics import EnsembleConfig
+from mbpo_jax.planners.agent import AgentConfig, MBRLAgent
+
+CEM = (("horizon", 5), ("population", 64), ("num_elites", 8), ("iterations", 3))
+TINY_MODEL = EnsembleConfig(
+    num_members=3,
+    num_elites=2,
+    hidden_sizes=(32, 32),
+    weight_decays=None,
+    learn_reward=False,
+    max_epochs=20,
+    batch_size=64,
+)
+
+
+def _agent(**kw):
+    base = dict(
+        env="point_mass",
+        env_options=(("dim", 2),),
+        planner="pets",
+        planner_options=(*CEM, ("num_particles", 1)),
+        episode_length=20,
+        init_episodes=2,
+        epochs=2,
+        ensemble=TINY_MODEL,
+    )
+    return MBRLAgent(AgentConfig(**{**base, **kw}))
+
+
+def test_true_dynamics_mpc_beats_random_and_is_deterministic():
+    agent = _agent(
+        true_dynamics=True,
+        planner="poplin_a_init",
+        planner_options=(
+            *CEM,
+            ("num_particles", 1),
+            ("hidden", (8,)),
+            ("policy_steps", 20),
+            ("policy_batch", 16),
+        ),
+    )
+    s0 = agent.init([0, 1])
+    assert s0.env_steps.tolist() == [40, 40] and s0.buffer.size.tolist() == [40, 40]
+    s1, m = agent.train_epoch(s0)
+    assert m["eval/return_mean"].shape == (2,)
+    # compare the MPC episode with the optimal and the do-nothing policies from its start state
+    env = agent.env
+    x0 = s1.buffer.data.obs[:, 40]  # [S, 2], first state of the MPC episode
+
+    def ret(policy, x):
+        def body(x, _):
+            x2 = x + env.step_size * policy(x)
+            return x2, -jnp.abs(x2).sum()
+
+        return jax.lax.scan(body, x, None, length=20)[1].sum()
+
+    opt = jax.vmap(lambda x: ret(env.optimal_action, x))(x0)
+    zero = jax.vmap(lambda x: ret(jnp.zeros_like, x))(x0)
+    mpc = m["eval/return_mean"]
+    assert bool(jnp.all(mpc <= opt + 1e-4)) and bool(jnp.all(mpc > 0.5 * (opt + zero))), (
+        mpc,
+        opt,
+        zero,
+    )
+    assert s1.buffer.size.tolist() == [60, 60] and s1.policy_buffer.size.tolist() == [20, 20]
+    assert np.isfinite(np.asarray(m["policy/bc_loss"])).all()
+    leaves_before = jax.tree.leaves(s0.planner.policy)
+    leaves_after = jax.tree.leaves(s1.planner.policy)
+    assert any(not np.allclose(a, b) for a, b in zip(leaves_before, leaves_after, strict=True))
+    # same seeds -> identical run; different seeds -> different data
+    _s1b, mb = agent.train_epoch(agent.init([0, 1]))
+    np.testing.assert_array_equal(m["eval/return_mean"], mb["eval/return_mean"])
+    assert float(m["eval/return_mean"][0]) != float(m["eval/return_mean"][1])
+
+
+@pytest.mark.slow
+def test_learned_model_loop_improves_and_reports_mbpo_metrics():
+    agent = _agent(propagation="tsinf", planner_options=(*CEM, ("num_particles", 4)), epochs=3)
+    state = agent.init(1)
+    returns = []
+    for _ in range(3):
+        state, m = agent.train_epoch(state)
+        returns.append(float(m["eval/return_mean"][0]))
+    for key in ("eval/return_mean", "train/return", "model/holdout_mse", "buffer/env_size"):
+        assert key in m
+    assert state.buffer.size.tolist() == [100] and state.env_steps.tolist() == [100]
+    # a random policy on this task returns about -10 to -20 over 20 steps; the MPC on a model
+    # fitted to 40-80 transitions does far better by the third episode
+    assert returns[-1] > -8.0, returns
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="planner"):
+        AgentConfig(planner="nope").validate()
+    with pytest.raises(ValueError, match="propagation"):
+        AgentConfig(propagation="ts2").validate()
+    with pytest.raises(ValueError, match="init_episodes"):
+        AgentConfig(init_episodes=0).validate()
