@@ -42,16 +42,17 @@ small gimbal, and so MJX needs no collision detection):
   walls are the slides' limits at +-(0.75 in - ball radius) = +-0.6875 in, exact for a ball in a
   square box (it touches the x walls iff |x| = 0.6875 in). The limits' solref time constant is
   4 ms (2 timesteps, the stiffest the integrator resolves), critically damped: a 0.4 m/s impact
-  penetrates under 1 mm and barely bounces, like steel on acrylic.
+  penetrates 0.7 mm and rebounds at 0.2 of its speed (steel on acrylic: a dull, short bounce).
 - Rolling without slipping: armature 2/5 m on each slide adds the ball's rotational inertia,
   giving the rolling-ball acceleration 5/7 g sin(tilt). Viscous damping 3.6e-5 N s/m models
-  rolling resistance (a free ball slows with a 5 s time constant).
+  rolling resistance (a ball on a level plate slows with a 5 s time constant).
 - Tilting body: the cube, a 3 mm acrylic shell 44 mm across (40 g, I = 5/18 m s^2 = 2.2e-5 kg m^2),
   centred on the pivots so its weight exerts no torque; the outer axis also carries a 10 g ring.
 - Hinges: range +-0.5 rad (the gimbal's stops); stiffness 3.3e-3 N m/rad (centring springs) and
   damping 3.9e-4 N m s/rad give a natural frequency of ~12 rad/s (2 Hz), damping ratio ~0.7. The
   springs make a held action a held tilt, so the plant is stable and a constant bias does not
-  drive the plate into its stops.
+  drive the plate into its stops. (The ball's own weight, 1.3 mN at most 17 mm off-axis, tilts
+  the sprung plate by at most 0.007 rad toward it: a weak, physical drift the agent corrects.)
 - Motors: gear 1 mN m, so full action holds a tilt of 1e-3 / 3.3e-3 = 0.30 rad (17 deg), where
   the ball accelerates at 2.1 m/s^2 and crosses the plate in ~0.2 s.
 - Timestep 2 ms (Euler, damping implicit), frame skip 10: dt = 20 ms (50 Hz control), many
