@@ -1,0 +1,404 @@
+"""Tests of the deep-ensemble dynamics model.
+
+Few distinct configs on purpose: each `fit` program costs seconds of CPU compile, so one fitted
+probabilistic model (module fixture) serves several tests and a tiny config the rest.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbpo_jax import normalizer, replay
+from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig, gaussian_nll, mbpo_weight_decays
+from mbpo_jax.types import Transition
+
+# ----------------------------------------------------------------------------- synthetic system
+# s' = A s + B a + sigma(s) eps, sigma(s) = 0.02 + 0.1 |s_0| (both dims); r = s_0 - a / 2 + 0.05 eps
+A_MAT = np.array([[0.9, 0.2], [-0.2, 0.9]], np.float32)
+B_MAT = np.array([[0.0], [0.5]], np.float32)
+
+
+def _true_mean(s, a):
+    return s @ A_MAT.T + a @ B_MAT.T, s[:, 0] - 0.5 * a[:, 0]
+
+
+def _true_std(s):
+    return np.repeat(0.02 + 0.1 * np.abs(s[:, :1]), 2, axis=1), np.full(s.shape[0], 0.05)
+
+
+def _system_data(n, seed):
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    a = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+    mean_s, mean_r = _true_mean(s, a)
+    std_s, std_r = _true_std(s)
+    s2 = (mean_s + std_s * rng.normal(size=mean_s.shape)).astype(np.float32)
+    r = (mean_r + std_r * rng.normal(size=mean_r.shape)).astype(np.float32)
+    return s, a, s2, r
+
+
+def _buffer(s, a, s2, r, capacity):
+    example = Transition(s[0], a[0], r[0], s2[0], np.float32(0))
+    buf = replay.init(example, capacity)
+    return replay.insert(buf, Transition(s, a, r, s2, np.zeros(len(r), np.float32)))
+
+
+MAIN_CFG = EnsembleConfig(
+    num_members=3,
+    num_elites=2,
+    hidden_sizes=(64, 64),
+    weight_decays=None,
+    batch_size=128,
+    max_epochs=150,
+    max_holdout=1000,
+    patience=20,
+    # Above MBPO's 1e-3: on this small problem the variance head is still lagging at the
+    # best-holdout-MSE snapshot with 1e-3 (the snapshot rule is MBPO's, on the mean only).
+    learning_rate=3e-3,
+)
+TINY_CFG = EnsembleConfig(
+    num_members=3,
+    num_elites=2,
+    hidden_sizes=(8,),
+    weight_decays=None,
+    batch_size=16,
+    max_epochs=3,  # a few epochs suffice for these tests, and keep the eager run short
+    max_holdout=30,
+    patience=2,
+)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    model = DynamicsEnsemble(MAIN_CFG, obs_size=2, action_size=1)
+    buf = _buffer(*_system_data(4000, seed=0), capacity=4096)
+    state = _jit(model, "init")(jax.random.PRNGKey(0))
+    state, metrics = jax.jit(model.fit)(state, buf, jax.random.key(1))
+    return model, state, jax.device_get(metrics)
+
+
+TINY_FIT = {}
+_JIT = {}
+
+
+def _jit(model, name):
+    """One cached jitted method per (model, name), so each program compiles once per module."""
+    key = (model, name)
+    if key not in _JIT:
+        _JIT[key] = jax.jit(
+            getattr(model, name), static_argnames=("mode",) if name == "step" else ()
+        )
+    return _JIT[key]
+
+
+def _tiny():
+    """Tiny model, a 256-row buffer of system data, and a trace-counted jitted fit."""
+    if not TINY_FIT:
+        model = DynamicsEnsemble(TINY_CFG, obs_size=2, action_size=1)
+        s, a, s2, r = _system_data(256, seed=3)
+        traces = []
+
+        def fit(state, buf, key):
+            traces.append(1)
+            return model.fit(state, buf, key)
+
+        TINY_FIT.update(model=model, data=(s, a, s2, r), fit=jax.jit(fit), traces=traces)
+    return TINY_FIT
+
+
+def _tiny_buffer(size):
+    s, a, s2, r = _tiny()["data"]
+    buf = _buffer(s, a, s2, r, capacity=256)
+    return buf.replace(size=jnp.int32(size))
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_config_defaults_and_validate():
+    c = EnsembleConfig()
+    c.validate()
+    assert (c.num_members, c.num_elites, c.hidden_sizes) == (7, 5, (200,) * 4)
+    assert c.layer_weight_decays == mbpo_weight_decays(4) == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
+    bad = {
+        "num_elites": {"num_elites": 8},
+        "weight_decays": {"hidden_sizes": (8, 8)},
+        "holdout_ratio": {"holdout_ratio": 1.0},
+        "activation": {"activation": "swishy"},
+        "patience": {"patience": 0},
+    }
+    for field, kw in bad.items():
+        with pytest.raises(ValueError, match=field):
+            dataclasses.replace(c, **kw).validate()
+    with pytest.raises(ValueError, match="num_members"):
+        DynamicsEnsemble(dataclasses.replace(c, num_members=0), 2, 1)
+    hash(DynamicsEnsemble(c, 2, 1))  # static under jit
+
+
+# ----------------------------------------------------------------------------- loss
+
+
+def test_gaussian_nll_matches_numpy():
+    rng = np.random.default_rng(0)
+    m, lv, t = (rng.normal(size=(7, 5)).astype(np.float32) for _ in range(3))
+    ref = np.mean(0.5 * ((t - m) ** 2 / np.exp(lv) + lv + np.log(2 * np.pi)))
+    np.testing.assert_allclose(gaussian_nll(m, lv, t), ref, rtol=1e-5)
+
+
+def _np_softplus(x):
+    return np.logaddexp(0.0, x)
+
+
+def test_member_loss_matches_independent_numpy():
+    model = DynamicsEnsemble(
+        dataclasses.replace(TINY_CFG, hidden_sizes=(5, 4), weight_decays=(0.1, 0.2, 0.3)), 2, 1
+    )
+    state = _jit(model, "init")(jax.random.PRNGKey(4))
+    member = jax.tree.map(lambda p: np.asarray(p[1]), state.params)
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(9, 3)).astype(np.float32)
+    y = rng.normal(size=(9, 3)).astype(np.float32)
+    w = (rng.uniform(size=9) < 0.7).astype(np.float32)
+
+    p = member["params"]
+    h = x
+    for name in ("hidden_0", "hidden_1"):
+        h = h @ p[name]["kernel"] + p[name]["bias"]
+        h = h / (1.0 + np.exp(-h))  # silu
+    out = h @ p["out"]["kernel"] + p["out"]["bias"]
+    mu, raw = out[:, :3], out[:, 3:]
+    hi, lo = p["max_logvar"], p["min_logvar"]
+    lv = hi - _np_softplus(hi - raw)
+    lv = lo + _np_softplus(lv - lo)
+    per_row = np.mean((mu - y) ** 2 * np.exp(-lv) + lv, axis=1)
+    data = np.sum(w * per_row) / np.sum(w)
+    decay = sum(
+        c * 0.5 * np.sum(p[n]["kernel"] ** 2)
+        for c, n in zip((0.1, 0.2, 0.3), ("hidden_0", "hidden_1", "out"), strict=True)
+    )
+    total = data + 0.01 * (hi.sum() - lo.sum()) + decay
+
+    got_total, got_data = jax.jit(model.member_loss)(member, x, y, w)
+    np.testing.assert_allclose(got_data, data, rtol=1e-4)
+    np.testing.assert_allclose(got_total, total, rtol=1e-4)
+    # MBPO's data term is 2 * NLL - log(2 pi) on the valid rows.
+    keep = w > 0
+    nll = gaussian_nll(mu[keep], lv[keep], y[keep])
+    np.testing.assert_allclose(2 * nll - np.log(2 * np.pi), data, rtol=1e-4)
+
+
+def test_logvar_within_bounds_even_for_extreme_outputs():
+    model = DynamicsEnsemble(TINY_CFG, 2, 1)
+    state = _jit(model, "init")(jax.random.PRNGKey(0))
+    params = state.params
+    out = params["params"]["out"]
+    params["params"]["out"] = {"kernel": out["kernel"] * 1e3, "bias": out["bias"]}
+    state = state.replace(params=params)
+    x = jax.random.normal(jax.random.key(0), (500, 3)) * 30.0
+    _, lv = _jit(model, "predict")(state, x[:, :2], x[:, 2:])  # identity normalisers
+    hi = params["params"]["max_logvar"][:, None, :]
+    lo = params["params"]["min_logvar"][:, None, :]
+    assert np.all(np.isfinite(lv))
+    # Soft bounds: the upper one can be exceeded by softplus(hi - lo) - (hi - lo) ~ 3e-5.
+    assert np.all(lv <= hi + 1e-4) and np.all(lv >= lo - 1e-4)
+    assert float(lv.max()) > 0.0 and float(lv.min()) < -9.0  # both bounds are actually reached
+
+
+# ----------------------------------------------------------------------------- fitting
+
+
+def test_fit_recovers_mean_and_noise_level(fitted):
+    model, state, _ = fitted
+    s, a, _, _ = _system_data(2000, seed=5)
+    mean, lv = _jit(model, "predict")(state, s, a)
+    mean = np.asarray(mean[state.elites])
+    std = np.exp(0.5 * np.asarray(lv[state.elites]))
+    mean_s, mean_r = _true_mean(s, a)
+    std_s, std_r = _true_std(s)
+    true_mean = np.concatenate([mean_s - s, mean_r[:, None]], axis=-1)
+    true_std = np.concatenate([std_s, std_r[:, None]], axis=-1)
+    # Mean: average error below 0.3 noise standard deviations in every output.
+    z = np.abs(mean - true_mean) / true_std
+    assert np.all(z.mean(axis=(0, 1)) < 0.3), z.mean(axis=(0, 1))
+    # Noise level: median predicted/true std within [0.75, 1.35] per output, and the
+    # heteroscedastic shape (std growing with |s_0|) is recovered: correlation > 0.8.
+    ratio = np.median(std / true_std, axis=(0, 1))
+    assert np.all((ratio > 0.75) & (ratio < 1.35)), ratio
+    for d in range(2):
+        corr = np.corrcoef(std[:, :, d].mean(0), true_std[:, d])[0, 1]
+        assert corr > 0.8, (d, corr)
+
+
+def test_fit_metrics_early_stopping_and_elites(fitted):
+    _, state, m = fitted
+    assert m["epochs"] < MAIN_CFG.max_epochs  # stopped by patience, not the cap
+    assert np.all(m["member_epochs"] <= m["epochs"]) and np.all(m["member_epochs"] > 0)
+    assert int(m["num_holdout"]) == 800 and int(m["num_train"]) == 3200
+    np.testing.assert_array_equal(state.elites, np.argsort(m["holdout_mse"])[:2])
+    np.testing.assert_allclose(state.holdout_mse, m["holdout_mse"])
+    assert np.all(np.isfinite(m["holdout_mse"])) and np.isfinite(m["train_loss"])
+    assert state.elites.dtype == jnp.int32 and state.elites.shape == (2,)
+    # Normalisers were refit on the training split (80% of the rows).
+    assert float(state.input_stats.count) == 3200.0
+    np.testing.assert_allclose(state.input_stats.std, np.sqrt(1 / 3), rtol=0.1)
+
+
+def test_no_retrace_as_data_grows_and_holdout_sizes():
+    t = _tiny()
+    model, fit = t["model"], t["fit"]
+    state = _jit(model, "init")(jax.random.PRNGKey(0))
+    n0 = len(t["traces"])
+    for size, n_hold in ((0, 0), (4, 0), (100, 20), (250, 30)):  # cap max_holdout = 30
+        state2, m = fit(state, _tiny_buffer(size), jax.random.key(size))
+        assert int(m["num_holdout"]) == n_hold and int(m["num_train"]) == size - n_hold
+        assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state2.params))
+    assert len(t["traces"]) - n0 <= 1
+    assert len(t["traces"]) == 1
+
+
+def test_empty_buffer_leaves_params_unchanged():
+    t = _tiny()
+    state = _jit(t["model"], "init")(jax.random.PRNGKey(0))
+    state2, m = t["fit"](state, _tiny_buffer(0), jax.random.key(0))
+    chex_equal = jax.tree.map(np.array_equal, state.params, state2.params)
+    assert all(jax.tree.leaves(chex_equal))
+    assert int(m["epochs"]) == TINY_CFG.patience
+
+
+def test_fit_deterministic_for_key():
+    t = _tiny()
+    state = _jit(t["model"], "init")(jax.random.PRNGKey(0))
+    buf = _tiny_buffer(200)
+    a, _ = t["fit"](state, buf, jax.random.key(7))
+    b, _ = t["fit"](state, buf, jax.random.key(7))
+    c, _ = t["fit"](state, buf, jax.random.key(8))
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not all(
+        np.array_equal(x, y)
+        for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(c.params), strict=True)
+    )
+
+
+def test_jit_and_non_jit_agree():
+    t = _tiny()
+    model = t["model"]
+    s, a, s2, r = _system_data(40, seed=3)
+    buf = _buffer(s, a, s2, r, capacity=256)
+    key = jax.random.key(2)
+    state = _jit(model, "init")(jax.random.PRNGKey(1))
+    jit_state, jit_m = t["fit"](state, buf, key)
+    # Un-jitted call: the set-up runs op by op, the while loops compile on their own. (A fully
+    # eager `disable_jit` fit agrees too but compiles every primitive: ~1 min of CI CPU.)
+    ref_state, ref_m = model.fit(state, buf, key)
+    assert int(jit_m["epochs"]) == int(ref_m["epochs"])
+    for x, y in zip(
+        jax.tree.leaves(jit_state.params), jax.tree.leaves(ref_state.params), strict=True
+    ):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(jit_state.elites, ref_state.elites)
+    np.testing.assert_allclose(jit_m["holdout_mse"], ref_m["holdout_mse"], rtol=1e-4)
+    # Prediction and sampling fully eager vs jit.
+    key = jax.random.key(5)
+    p_jit = _jit(model, "predict")(jit_state, s[:8], a[:8])
+    n_jit = _jit(model, "step")(jit_state, s[:8], a[:8], key)
+    with jax.disable_jit():
+        p_eager = model.predict(jit_state, s[:8], a[:8])
+        n_eager = model.step(jit_state, s[:8], a[:8], key)
+    for x, y in zip(
+        jax.tree.leaves((p_jit, n_jit)), jax.tree.leaves((p_eager, n_eager)), strict=True
+    ):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+
+
+def test_deterministic_variant_without_reward_with_bootstrap():
+    cfg = dataclasses.replace(TINY_CFG, probabilistic=False, learn_reward=False, bootstrap=True)
+    model = DynamicsEnsemble(cfg, 2, 1)
+    state = _jit(model, "init")(jax.random.PRNGKey(0))
+    assert "max_logvar" not in state.params["params"]
+    s, a, s2, r = _system_data(256, seed=3)
+    state, m = jax.jit(model.fit)(state, _buffer(s, a, s2, r, 256), jax.random.key(0))
+    assert np.all(np.isfinite(m["holdout_mse"])) and np.all(m["holdout_mse"] < 1.0)
+    mean, lv = _jit(model, "predict")(state, s[:6], a[:6])
+    assert mean.shape == lv.shape == (3, 6, 2)
+    assert np.all(np.isneginf(lv))  # documented: zero variance
+    nxt, rew = _jit(model, "step")(state, s[:6], a[:6], jax.random.key(1), mode="random_elite")
+    elite_means = np.asarray(mean[state.elites])
+    # No noise: each row equals one elite's mean exactly; reward comes from env.reward_fn.
+    assert np.all(np.any(np.all(np.isclose(elite_means, nxt - s[:6], atol=1e-6), -1), 0))
+    np.testing.assert_array_equal(rew, np.zeros(6))
+
+
+# ----------------------------------------------------------------------------- prediction
+
+
+def _marked_state(model, elites):
+    """State where member m predicts delta = reward = m with tiny noise (normalisers identity)."""
+    state = _jit(model, "init")(jax.random.PRNGKey(0))
+    p = state.params["params"]
+    m_count = model.config.num_members
+    t_size = model.target_size
+    members = jnp.arange(m_count, dtype=jnp.float32)[:, None]
+    bias = jnp.concatenate([jnp.tile(members, (1, t_size)), jnp.full((m_count, t_size), -50.0)], 1)
+    p["out"] = {"kernel": jnp.zeros_like(p["out"]["kernel"]), "bias": bias}
+    return state.replace(params={"params": p}, elites=jnp.asarray(elites, jnp.int32))
+
+
+def test_random_elite_draws_every_elite_equally_often():
+    cfg = dataclasses.replace(TINY_CFG, num_members=5, num_elites=3)
+    model = DynamicsEnsemble(cfg, 2, 1)
+    state = _marked_state(model, elites=[4, 1, 2])
+    n = 30_000
+    obs = jnp.zeros((n, 2))
+    nxt, rew = _jit(model, "step")(state, obs, jnp.zeros((n, 1)), jax.random.key(3))
+    drawn = np.rint(np.asarray(rew)).astype(int)
+    np.testing.assert_array_equal(drawn, np.rint(np.asarray(nxt[:, 0])).astype(int))
+    counts = np.bincount(drawn, minlength=5)
+    assert counts[0] == counts[3] == 0  # non-elites never drawn
+    # Binomial sd = sqrt(n / 3 * 2 / 3) ~ 82: a 600-row band is > 7 sd.
+    assert np.all(np.abs(counts[[4, 1, 2]] - n / 3) < 600), counts
+    assert 0 < float(jnp.std(nxt[:, 0] - jnp.rint(nxt[:, 0]))) < 0.02  # noise is sampled
+
+
+def test_member_and_mean_modes_and_shapes():
+    cfg = dataclasses.replace(TINY_CFG, num_members=5, num_elites=3)
+    model = DynamicsEnsemble(cfg, 2, 1)
+    state = _marked_state(model, elites=[4, 1, 2])
+    obs = jnp.ones((6, 2))
+    act = jnp.zeros((6, 1))
+    idx = jnp.array([0, 1, 2, 3, 4, 0])
+    step = _jit(model, "step")
+    nxt, rew = step(state, obs, act, jax.random.key(0), mode="member", member_idx=idx)
+    assert nxt.shape == (6, 2) and rew.shape == (6,)
+    assert nxt.dtype == rew.dtype == jnp.float32
+    np.testing.assert_allclose(rew, idx, atol=0.05)
+    np.testing.assert_allclose(nxt, obs + idx[:, None], atol=0.05)
+    nxt, rew = step(state, obs, act, jax.random.key(0), mode="mean")
+    np.testing.assert_allclose(rew, np.full(6, 7 / 3), rtol=1e-6)  # mean of elites 4, 1, 2
+    mean, lv = _jit(model, "predict")(state, obs, act)
+    assert mean.shape == lv.shape == (5, 6, 3)
+    np.testing.assert_allclose(mean[:, 0, 2], np.arange(5), atol=1e-6)
+    assert _jit(model, "disagreement")(state, obs, act).shape == (6,)
+    # Leading batch axes pass through.
+    nxt, rew = step(state, jnp.ones((2, 3, 2)), jnp.zeros((2, 3, 1)), jax.random.key(1))
+    assert nxt.shape == (2, 3, 2) and rew.shape == (2, 3)
+    with pytest.raises(ValueError, match="member_idx"):
+        model.step(state, obs, act, jax.random.key(0), mode="member")
+    with pytest.raises(ValueError, match="mode"):
+        model.step(state, obs, act, jax.random.key(0), mode="ts1")
+
+
+def test_predict_denormalises_with_target_stats():
+    model = DynamicsEnsemble(TINY_CFG, 2, 1)
+    state = _marked_state(model, elites=[0, 1])
+    stats = normalizer.NormalizerState(
+        mean=jnp.array([1.0, 2.0, 3.0]), var=jnp.array([4.0, 9.0, 16.0]), count=jnp.float32(10)
+    )
+    state = state.replace(target_stats=stats)
+    mean, lv = _jit(model, "predict")(state, jnp.zeros((1, 2)), jnp.zeros((1, 1)))
+    np.testing.assert_allclose(mean[2, 0], 2.0 * np.array([2.0, 3.0, 4.0]) + [1.0, 2.0, 3.0])
+    raw = lv[2, 0] - 2.0 * np.log([2.0, 3.0, 4.0])
+    np.testing.assert_allclose(raw, raw[0], rtol=1e-5)  # same normalised logvar in every dim
