@@ -68,7 +68,7 @@ class MBPOConfig:
     # --- derived sizes --------------------------------------------------------------------
     @property
     def max_rollout_length(self) -> int:
-        return int(max(self.rollout_schedule[2], self.rollout_schedule[3]))
+        return max(self.rollout_schedule[2], self.rollout_schedule[3])
 
     @property
     def fits_per_epoch(self) -> int:
@@ -89,7 +89,7 @@ class MBPOConfig:
 
     @property
     def sac_real_batch(self) -> int:
-        return int(round(self.sac.batch_size * self.real_ratio))
+        return round(self.sac.batch_size * self.real_ratio)
 
     def validate(self) -> MBPOConfig:
         """Checks the configuration before anything compiles; raises ValueError naming the field.

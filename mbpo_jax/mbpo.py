@@ -310,7 +310,10 @@ class MBPO:
 
     # --- component timing (for the epoch's time split; host-side, between epochs) -------------
     def profile_components(self, state: TrainState, repeats: int = 3) -> dict[str, float]:
-        """Seconds per call of each phase, compiled separately, on a copy of `state`.
+        """Seconds of each phase, compiled separately, on a copy of `state`.
+
+        "env" and "sac" are a whole epoch's worth of steps (scanned); "model_fit" and "rollout"
+        are one fit and one rollout generation at the current data size and k.
 
         The fused epoch cannot be timed from inside; this measures the same per-seed functions
         (vmapped over the same seeds) so an epoch's wall-clock can be split into environment,
@@ -334,17 +337,20 @@ class MBPO:
             )  # fmt: skip
             return s.replace(model_buffer=buf)
 
-        def env_steps(s):
-            def body(s, _):
-                return self._env_phase(s, jnp.bool_(False))[0], None
+        def per_step(phase):
+            # scanned like in the epoch, so per-call dispatch does not inflate the figure
+            def run(s):
+                return jax.lax.scan(lambda s, _: (phase(s), None), s, None, self.steps_per_call)[0]
 
-            return jax.lax.scan(body, s, None, length=self.steps_per_call)[0]
+            return run
 
+        env_step = per_step(lambda s: self._env_phase(s, jnp.bool_(False))[0])
+        sac_step = per_step(lambda s: self._sac_phase(s)[0])
         fns = {
-            "env": (jax.jit(jax.vmap(env_steps)), ()),
+            "env": (jax.jit(jax.vmap(env_step)), ()),
             "model_fit": (jax.jit(jax.vmap(fit_only)), ()),
             "rollout": (jax.jit(jax.vmap(rollout_only, in_axes=(0, None))), (k,)),
-            "sac": (jax.jit(jax.vmap(lambda s: self._sac_phase(s)[0])), ()),
+            "sac": (jax.jit(jax.vmap(sac_step)), ()),
         }
         out = {}
         for name, (fn, extra) in fns.items():
@@ -362,7 +368,7 @@ class MBPO:
             "env": per_call["env"],
             "model_fit": per_call["model_fit"] * fits,
             "rollout": per_call["rollout"] * fits,
-            "sac": per_call["sac"] * self.steps_per_call,
+            "sac": per_call["sac"],
         }
 
 

@@ -26,7 +26,7 @@ def test_hopper_preset_is_mbpo_defaults():
 
 
 def test_unknown_preset_lists_valid():
-    with pytest.raises(ValueError, match="valid: .*hopper"):
+    with pytest.raises(ValueError, match=r"valid: .*hopper"):
         preset("hoper")
 
 
