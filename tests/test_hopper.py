@@ -73,27 +73,26 @@ def test_shapes_and_dtypes(env, rollout):
     assert np.isfinite(traj["obs"]).all()
 
 
-def test_deterministic_for_a_key(env, rollout):
+def test_deterministic_for_a_key(rollout):
     run, first, traj = rollout
     first2, traj2 = run(jax.random.PRNGKey(0))
     np.testing.assert_array_equal(first.obs, first2.obs)
     np.testing.assert_array_equal(traj["final_obs"], np.asarray(traj2["final_obs"]))
-    s1 = env.reset(jax.random.PRNGKey(3))
-    s2 = env.reset(jax.random.PRNGKey(4))
-    assert not np.allclose(s1.obs, s2.obs)
+    # different keys, different initial states
+    assert len({tuple(np.round(o, 7)) for o in np.asarray(first.obs)}) == B
 
 
-def test_reset_bounds(env):
-    keys = jax.random.split(jax.random.PRNGKey(5), 256)
-    state = jax.jit(jax.vmap(env.reset))(keys)
-    qpos, qvel = np.asarray(state.pipeline_state.qpos), np.asarray(state.pipeline_state.qvel)
+def test_reset_bounds(env, rollout):
+    _, first, _ = rollout
+    qpos = np.asarray(first.pipeline_state.qpos)
+    qvel = np.asarray(first.pipeline_state.qvel)
     qpos0 = env.mj_model.qpos0
     s = env.reset_noise_scale
     assert np.all(np.abs(qpos - qpos0) <= s + 1e-6)
     assert np.all(np.abs(qvel) <= s + 1e-6)
-    # uniform, not a point: the noise fills most of its interval
+    # uniform, not a point: the noise fills most of its interval (fails w.p. 0.9^96 ~ 4e-5)
     assert np.abs(qpos - qpos0).max() > 0.9 * s
-    np.testing.assert_allclose(np.asarray(state.obs), np.concatenate([qpos[:, 1:], qvel], 1))
+    np.testing.assert_allclose(np.asarray(first.obs), np.concatenate([qpos[:, 1:], qvel], 1))
 
 
 def test_termination_and_truncation_reported_separately(rollout):
