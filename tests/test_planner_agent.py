@@ -103,3 +103,39 @@ def test_config_validation():
         AgentConfig(propagation="ts2").validate()
     with pytest.raises(ValueError, match="init_episodes"):
         AgentConfig(init_episodes=0).validate()
+
+
+def test_mbmf_behaviour_clone_then_finetune():
+    from mbpo_jax import replay
+    from mbpo_jax.planners import mbmf
+    from mbpo_jax.sac import SAC, SACConfig
+
+    agent = _agent(
+        true_dynamics=True,
+        planner="random_shooting",
+        planner_options=(("horizon", 3), ("population", 128)),
+        init_episodes=1,
+    )
+    st, _ = agent.train_epoch(agent.init(1))
+    pb = jax.tree.map(lambda x: x[0], st.policy_buffer)
+    sac = SAC(SACConfig(hidden_sizes=(16, 16), batch_size=16), 2, 2)
+    s0 = sac.init(jax.random.key(0))
+    s1, losses = mbmf.behaviour_clone(
+        sac,
+        s0,
+        pb.data.obs,
+        pb.data.action,
+        jax.random.key(1),
+        count=pb.size,
+        steps=200,
+        batch_size=16,
+    )
+    assert float(losses[-20:].mean()) < 0.5 * float(losses[:20].mean())
+    valid = jnp.arange(pb.capacity) < pb.size  # the 20 MPC transitions
+    buf = replay.insert(replay.init(jax.tree.map(lambda x: x[0], pb.data), 200), pb.data, valid)
+    s2, buf, m = mbmf.finetune(
+        sac, agent.env, s1, buf, jax.random.key(2), steps=40, episode_length=20
+    )
+    assert int(buf.size) == 60 and float(m["finetune/episodes"]) == 2.0
+    assert np.isfinite(float(m["finetune/return"]))
+    assert int(s2.step) == int(s1.step) + 40
