@@ -2,8 +2,7 @@
 
 The twin Q functions are one `EnsembleMLP` whose parameters carry a leading member axis, so both
 critics run as batched matmuls (one kernel per layer for both) instead of two separate networks.
-SAC's fused update (`mbpo_jax.sac`) goes further and evaluates the online, stopped-gradient and
-target critics as one 6-member ensemble; that is why `EnsembleMLP` takes member-specific inputs.
+`EnsembleMLP` also takes member-specific inputs ([M, ..., in]).
 
 References:
     Haarnoja et al. 2018a, "Soft Actor-Critic: Off-Policy Maximum Entropy Deep Reinforcement

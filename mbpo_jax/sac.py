@@ -11,10 +11,12 @@ One update is one fused program (MBPO spends most of its time here):
 * all three losses (critic, actor, temperature) are computed from the parameters at the start of
   the step, as in Brax's SAC, so they share one forward pass and one backward pass through the
   sum of the losses; `stop_gradient` keeps each loss's gradient on its own parameters, so the
-  joint gradient equals the three separate gradients;
-* the policy runs once on [obs; next_obs] (2B rows);
-* the six critic evaluations (online Q_1,2 at (s, a), stopped Q_1,2 at (s, a~pi), target Q_1,2 at
-  (s', a'~pi)) are one 6-member batched MLP, i.e. one matmul per layer;
+  joint gradient equals the three separate gradients (Brax runs three backward passes and
+  re-runs the policy for each loss);
+* the twin critics are one 2-member batched MLP (one matmul per layer for both), evaluated three
+  times, grouped by which gradient is needed so no backward work is wasted; the target pass
+  has no backward at all. (A single 6-member pass was tried and measured 1.8x slower on CPU:
+  a stacked parameter array's backward computes the weight gradients of all members.)
 * one Adam over the joint parameter tree {policy, q, log_alpha}, then Polyak averaging.
 
 References (equation numbers of Haarnoja et al. 2018b, arXiv:1812.05905, unless noted):
@@ -149,7 +151,7 @@ class SAC:
         return TanhGaussianPolicy(c.hidden_sizes, self.action_size, c.log_std_min, c.log_std_max)
 
     def critic(self, num_members: int = 2) -> TwinQ:
-        """The critic module; `num_members` = 6 evaluates online, stopped and target at once."""
+        """The twin-critic module (members on a leading axis)."""
         return TwinQ(self.config.hidden_sizes, num_members)
 
     @property
@@ -234,33 +236,22 @@ class SAC:
         b = batch.reward.shape[0]
         alpha = jnp.exp(trainable["log_alpha"])
 
-        # One policy pass on [obs; next_obs]; the next_obs half only feeds the (stopped) target.
-        obs2 = jnp.concatenate([batch.obs, batch.next_obs], axis=0)
-        mean, log_std = self.policy.apply({"params": trainable["policy"]}, obs2)
-        noise = jax.random.normal(key, mean.shape, mean.dtype)
-        a2, logp2 = tanh_gaussian_sample(mean, log_std, noise)
-        a_pi, logp_pi = a2[:b], logp2[:b]
-        a_next, logp_next = sg(a2[b:]), sg(logp2[b:])
+        # Policy at s (gradient to the actor) and at s' (target only, no gradient). Separate
+        # calls: a joint [obs; next_obs] pass would back-propagate through B extra rows.
+        noise = jax.random.normal(key, (2 * b, self.action_size))
+        mean, log_std = self.policy.apply({"params": trainable["policy"]}, batch.obs)
+        a_pi, logp_pi = tanh_gaussian_sample(mean, log_std, noise[:b])
+        mean_n, log_std_n = self.policy.apply({"params": sg(trainable["policy"])}, batch.next_obs)
+        a_next, logp_next = sg(tanh_gaussian_sample(mean_n, log_std_n, noise[b:]))
 
-        # Six critic evaluations as one ensemble: online at (s, a) [grad to q], online at
-        # (s, a~) [grad to the policy only], target at (s', a').
+        # Each twin pair is one batched (2-member) MLP. Three pairs, grouped by what needs a
+        # gradient so that no backward work is wasted: online at (s, a) [grad to q], online at
+        # (s, a~) [grad to the action only], target at (s', a') [no grad].
+        critic = self.critic()
         q = trainable["q"]
-        q6 = jax.tree.map(
-            lambda p, t: jnp.concatenate([p, sg(p), sg(t)], axis=0), q, target_q_params
-        )
-        obs6 = jnp.stack(
-            [batch.obs, batch.obs, batch.obs, batch.obs, batch.next_obs, batch.next_obs]
-        )
-        act6 = jnp.concatenate(
-            [
-                jnp.broadcast_to(batch.action, (2, *batch.action.shape)),
-                jnp.broadcast_to(a_pi, (2, *a_pi.shape)),
-                jnp.broadcast_to(a_next, (2, *a_next.shape)),
-            ],
-            axis=0,
-        )
-        q_all = self.critic(6).apply({"params": q6}, obs6, act6, per_member=True)  # [6, B]
-        q_data, q_pi, q_targ = q_all[0:2], q_all[2:4], q_all[4:6]
+        q_data = critic.apply({"params": q}, batch.obs, batch.action)  # [2, B]
+        q_pi = critic.apply({"params": sg(q)}, batch.obs, a_pi)
+        q_targ = critic.apply({"params": sg(target_q_params)}, batch.next_obs, a_next)
 
         # Eq. 3 and Eq. 5: soft target with the minimum of the target critics.
         v_next = jnp.min(q_targ, axis=0) - sg(alpha) * logp_next

@@ -1,0 +1,272 @@
+"""SAC update latency: the project's fused update vs a hand-written floor vs Brax's SAC update.
+
+What is measured: one jitted call runs `--updates` consecutive SAC gradient steps in a
+`lax.scan` (critic, actor, temperature, Polyak targets) on batches already on the device, so
+Python dispatch and data transfer are excluded; the time of a call divided by `--updates` is the
+latency of one update (for N vmapped seeds: of one update of all N seeds). Compilation is
+excluded (one warm-up call); the median over `--repeats` calls is reported.
+
+Implementations, all the same math (tanh-Gaussian policy, twin critics with the minimum in the
+target, entropy-regularised target, learned temperature, Adam, Polyak):
+
+* `project`: `mbpo_jax.sac.SAC.update_many`.
+* `floor`: written here with plain jnp matmuls and optax, no abstraction and no fusion tricks:
+  lists of (W, b) per network, two separate critics, one backward pass through the sum of the
+  three losses, one Adam.
+* `brax`: Brax's own SAC pieces (`brax.training.agents.sac.networks.make_sac_networks`,
+  `losses.make_losses`, `brax.training.gradients.gradient_update_fn`) composed into a step the
+  way `brax.training.agents.sac.train` composes them (alpha, critic, actor updates from the
+  parameters at the start of the step, then Polyak). Brax's `train` cannot time updates alone,
+  so this isolates exactly its update math; replay sampling and env steps are not included in
+  any of the three.
+
+    python benchmarks/sac_update.py --updates 100 --repeats 5 --seeds 1 8 --out sac_update.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from datetime import date
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mbpo_jax.sac import SAC, SACConfig
+from mbpo_jax.types import Transition
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def make_batches(key, g: int, b: int, obs: int, act: int) -> Transition:
+    k = jax.random.split(key, 5)
+    return Transition(
+        obs=jax.random.normal(k[0], (g, b, obs)),
+        action=jax.random.uniform(k[1], (g, b, act), minval=-1, maxval=1),
+        reward=jax.random.normal(k[2], (g, b)),
+        next_obs=jax.random.normal(k[3], (g, b, obs)),
+        terminal=(jax.random.uniform(k[4], (g, b)) < 0.05).astype(jnp.float32),
+    )
+
+
+# --- project ----------------------------------------------------------------------------------
+def project_impl(cfg: SACConfig, obs: int, act: int):
+    sac = SAC(cfg, obs, act)
+    return sac.init, sac.update_many
+
+
+# --- floor: plain jnp + optax -------------------------------------------------------------------
+def floor_impl(cfg: SACConfig, obs: int, act: int):
+    opt = optax.adam(cfg.learning_rate)
+    te = -float(act) if cfg.target_entropy is None else cfg.target_entropy
+
+    def init_mlp(key, sizes):
+        keys = jax.random.split(key, len(sizes) - 1)
+        return [
+            (jax.random.normal(k, (i, o)) / np.sqrt(i), jnp.zeros(o))
+            for k, i, o in zip(keys, sizes[:-1], sizes[1:], strict=True)
+        ]
+
+    def mlp(params, x):
+        for w, b in params[:-1]:
+            x = jax.nn.relu(x @ w + b)
+        w, b = params[-1]
+        return x @ w + b
+
+    def pi(params, o, eps):
+        mean, z = jnp.split(mlp(params, o), 2, axis=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(z) + 1)
+        u = mean + jnp.exp(log_std) * eps
+        logp = -0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)
+        logp = logp - 2 * (np.log(2) - u - jax.nn.softplus(-2 * u))
+        return jnp.tanh(u), logp.sum(-1)
+
+    def init(key):
+        h = list(cfg.hidden_sizes)
+        kp, k1, k2 = jax.random.split(key, 3)
+        q = (init_mlp(k1, [obs + act, *h, 1]), init_mlp(k2, [obs + act, *h, 1]))
+        tr = {"pi": init_mlp(kp, [obs, *h, 2 * act]), "q": q, "log_alpha": jnp.float32(0)}
+        return tr, q, opt.init(tr)
+
+    def loss(tr, tq, batch, key):
+        sg = jax.lax.stop_gradient
+        k1, k2 = jax.random.split(key)
+        alpha = jnp.exp(tr["log_alpha"])
+        a_n, logp_n = pi(tr["pi"], batch.next_obs, jax.random.normal(k1, batch.action.shape))
+        x_n = jnp.concatenate([batch.next_obs, sg(a_n)], -1)
+        v = jnp.minimum(mlp(tq[0], x_n), mlp(tq[1], x_n))[:, 0] - sg(alpha * logp_n)
+        y = sg(cfg.reward_scale * batch.reward + cfg.discount * (1 - batch.terminal) * v)
+        x = jnp.concatenate([batch.obs, batch.action], -1)
+        critic = sum(0.5 * jnp.mean((mlp(q, x)[:, 0] - y) ** 2) for q in tr["q"])
+        a, logp = pi(tr["pi"], batch.obs, jax.random.normal(k2, batch.action.shape))
+        x_pi = jnp.concatenate([batch.obs, a], -1)
+        q_pi = jnp.minimum(*(mlp(sg(q), x_pi) for q in tr["q"]))[:, 0]
+        actor = jnp.mean(sg(alpha) * logp - q_pi)
+        alpha_loss = -alpha * jnp.mean(sg(logp) + te)
+        return critic + actor + alpha_loss
+
+    def update_many(state, batches, key):
+        def step(s, xs):
+            tr, tq, os = s
+            batch, k = xs
+            g = jax.grad(loss)(tr, tq, batch, k)
+            upd, os = opt.update(g, os, tr)
+            tr = optax.apply_updates(tr, upd)
+            tq = jax.tree.map(lambda t, p: t + cfg.tau * (p - t), tq, tr["q"])
+            return (tr, tq, os), None
+
+        n = batches.reward.shape[0]
+        state, _ = jax.lax.scan(step, state, (batches, jax.random.split(key, n)))
+        return state, {}
+
+    return init, update_many
+
+
+# --- brax ---------------------------------------------------------------------------------------
+def brax_impl(cfg: SACConfig, obs: int, act: int):
+    from brax.training import gradients
+    from brax.training import types as btypes
+    from brax.training.acme import running_statistics, specs
+    from brax.training.agents.sac import losses as sac_losses
+    from brax.training.agents.sac import networks as sac_networks
+
+    nets = sac_networks.make_sac_networks(obs, act, hidden_layer_sizes=cfg.hidden_sizes)
+    alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
+        nets, reward_scaling=cfg.reward_scale, discounting=cfg.discount, action_size=act
+    )
+    # as in brax's train: alpha Adam at 3e-4, policy and critic Adam at `learning_rate`
+    opt_alpha = optax.adam(3e-4)
+    opt_pi = optax.adam(cfg.learning_rate)
+    opt_q = optax.adam(cfg.learning_rate)
+    alpha_update = gradients.gradient_update_fn(alpha_loss, opt_alpha, pmap_axis_name=None)
+    critic_update = gradients.gradient_update_fn(critic_loss, opt_q, pmap_axis_name=None)
+    actor_update = gradients.gradient_update_fn(actor_loss, opt_pi, pmap_axis_name=None)
+    norm = running_statistics.init_state(specs.Array((obs,), jnp.dtype("float32")))
+
+    def init(key):
+        kp, kq = jax.random.split(key)
+        pp, qp, la = nets.policy_network.init(kp), nets.q_network.init(kq), jnp.float32(0)
+        return (pp, qp, qp, la, opt_pi.init(pp), opt_q.init(qp), opt_alpha.init(la))
+
+    def to_brax(b: Transition):
+        return btypes.Transition(
+            observation=b.obs,
+            action=b.action,
+            reward=b.reward,
+            discount=1.0 - b.terminal,
+            next_observation=b.next_obs,
+            extras={"state_extras": {"truncation": jnp.zeros_like(b.reward)}, "policy_extras": {}},
+        )
+
+    def update_many(state, batches, key):
+        def step(s, xs):
+            pp, qp, tq, la, opp, oq, oa = s
+            batch, k = xs
+            t = to_brax(batch)
+            ka, kc, kp = jax.random.split(k, 3)
+            _, la_new, oa = alpha_update(la, pp, norm, t, ka, optimizer_state=oa)
+            alpha = jnp.exp(la)
+            _, qp_new, oq = critic_update(qp, pp, norm, tq, alpha, t, kc, optimizer_state=oq)
+            _, pp_new, opp = actor_update(pp, norm, qp, alpha, t, kp, optimizer_state=opp)
+            tq = jax.tree.map(lambda x, y: x * (1 - cfg.tau) + y * cfg.tau, tq, qp_new)
+            return (pp_new, qp_new, tq, la_new, opp, oq, oa), None
+
+        n = batches.reward.shape[0]
+        state, _ = jax.lax.scan(step, state, (batches, jax.random.split(key, n)))
+        return state, {}
+
+    return init, update_many
+
+
+IMPLS: dict[str, Callable] = {"project": project_impl, "floor": floor_impl, "brax": brax_impl}
+
+
+def time_impl(name, cfg, obs, act, seeds, updates, repeats) -> dict:
+    init, update_many = IMPLS[name](cfg, obs, act)
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    batches = jax.vmap(lambda k: make_batches(k, updates, cfg.batch_size, obs, act))(keys)
+    if seeds == 1:
+        state = jax.jit(init)(keys[0])
+        batches = jax.tree.map(lambda x: x[0], batches)
+        fn = jax.jit(lambda s, b, k: update_many(s, b, k)[0], donate_argnums=0)
+        key = keys[0]
+    else:
+        state = jax.jit(jax.vmap(init))(keys)
+        fn = jax.jit(jax.vmap(lambda s, b, k: update_many(s, b, k)[0]), donate_argnums=0)
+        key = keys
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(fn(state, batches, key))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(fn(state, batches, key))
+        times.append(time.perf_counter() - t0)
+    us = 1e6 * statistics.median(times) / updates
+    return {
+        "impl": name,
+        "seeds": seeds,
+        "us_per_update": us,
+        "us_per_seed_update": us / seeds,
+        "updates_per_s": seeds * 1e6 / us,
+        "compile_s": compile_s,
+        "times_s": times,
+    }
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--obs", type=int, default=11)
+    p.add_argument("--act", type=int, default=3)
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--updates", type=int, default=1000, help="updates per jitted call (scan)")
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
+    p.add_argument("--impls", nargs="+", default=list(IMPLS), choices=list(IMPLS))
+    p.add_argument("--out", type=str, default=None)
+    a = p.parse_args(argv)
+    cfg = SACConfig(hidden_sizes=tuple(a.hidden), batch_size=a.batch)
+
+    rows = []
+    for seeds in a.seeds:
+        for name in a.impls:
+            r = time_impl(name, cfg, a.obs, a.act, seeds, a.updates, a.repeats)
+            rows.append(r)
+            print(f"  {name:8s} seeds={seeds}: {r['us_per_update']:9.1f} us/update", flush=True)
+
+    dev = jax.devices()[0]
+    header = (
+        f"SAC update, batch {a.batch}, hidden {a.hidden}, obs {a.obs}, act {a.act}, "
+        f"{a.updates} updates per call, median of {a.repeats}; "
+        f"{dev.platform} {getattr(dev, 'device_kind', '')}"
+    )
+    print("\n" + header)
+    print(f"{'impl':8s} {'seeds':>5s} {'us/update':>10s} {'us/seed-upd':>11s} {'vs floor':>9s}")
+    for r in rows:
+        floor = next((x for x in rows if x["impl"] == "floor" and x["seeds"] == r["seeds"]), None)
+        rel = f"{r['us_per_update'] / floor['us_per_update']:.2f}x" if floor else "-"
+        print(
+            f"{r['impl']:8s} {r['seeds']:5d} {r['us_per_update']:10.1f} "
+            f"{r['us_per_seed_update']:11.1f} {rel:>9s}"
+        )
+    if a.out:
+        meta = {
+            "date": date.today().isoformat(),
+            "device": f"{dev.platform} {getattr(dev, 'device_kind', '')}",
+            "host": platform.node(),
+            "jax": jax.__version__,
+            "args": vars(a),
+        }
+        with open(a.out, "w") as f:
+            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
