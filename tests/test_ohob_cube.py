@@ -114,7 +114,7 @@ def test_obs_is_the_full_state(env):
     # the ball's slides are in metres along the plate axes; the obs is in inches
     np.testing.assert_allclose(qpos[:, 2], obs[:, 0] * INCH, rtol=1e-6)
     np.testing.assert_allclose(qvel[:, 3], obs[:, 5] * INCH, rtol=1e-6)
-    # state_from_obs (with the physics' forward pass) reproduces the observation
+    # state_from_obs / reset (with mjx.forward) only traced here: the controller test runs them
     state = jax.eval_shape(env.state_from_obs, jax.ShapeDtypeStruct((8,), jnp.float32))
     assert state.obs.shape == (8,)
 
