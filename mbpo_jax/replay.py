@@ -45,9 +45,7 @@ def init(example: Transition, capacity: int) -> ReplayBuffer:
     data = jax.tree.map(
         lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example
     )
-    return ReplayBuffer(
-        data=data, size=jnp.int32(0), pos=jnp.int32(0), capacity=capacity
-    )
+    return ReplayBuffer(data=data, size=jnp.int32(0), pos=jnp.int32(0), capacity=capacity)
 
 
 def insert(buf: ReplayBuffer, batch: Transition, mask: jax.Array | None = None) -> ReplayBuffer:
@@ -77,9 +75,7 @@ def insert(buf: ReplayBuffer, batch: Transition, mask: jax.Array | None = None) 
         count = offsets[-1] + 1 if n > 0 else jnp.int32(0)
         # Out-of-range index + mode="drop" discards the row without a data-dependent shape.
         idx = jnp.where(mask, (buf.pos + offsets) % buf.capacity, buf.capacity)
-    data = jax.tree.map(
-        lambda d, x: d.at[idx].set(x.astype(d.dtype), mode="drop"), buf.data, batch
-    )
+    data = jax.tree.map(lambda d, x: d.at[idx].set(x.astype(d.dtype), mode="drop"), buf.data, batch)
     return buf.replace(
         data=data,
         size=jnp.minimum(buf.size + count, buf.capacity),
@@ -102,3 +98,28 @@ def sample(buf: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
     """
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buf.size, 1))
     return jax.tree.map(lambda d: d[idx], buf.data)
+
+
+def grow(buf: ReplayBuffer, capacity: int) -> ReplayBuffer:
+    """A larger buffer holding the same rows (oldest first), e.g. when a run is extended.
+
+    Args:
+        buf: the buffer (on the host or device; not traced: capacity is static).
+        capacity: new capacity, at least the old one.
+
+    Returns:
+        A buffer of the new capacity with the same size and contents.
+    """
+    if capacity < buf.capacity:
+        raise ValueError(f"cannot shrink a buffer from {buf.capacity} to {capacity} rows")
+    if capacity == buf.capacity:
+        return buf
+    # unroll the ring so that the oldest row comes first and writing continues after the last
+    start = jnp.where(buf.size == buf.capacity, buf.pos, 0)
+    order = (start + jnp.arange(buf.capacity)) % buf.capacity
+    pad = capacity - buf.capacity
+    data = jax.tree.map(
+        lambda d: jnp.concatenate([d[order], jnp.zeros((pad, *d.shape[1:]), d.dtype)]), buf.data
+    )
+    # pos is a new array, not `size` itself: a donated state must not alias two leaves
+    return ReplayBuffer(data=data, size=buf.size, pos=buf.size % capacity, capacity=capacity)

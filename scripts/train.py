@@ -60,10 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mbpo_jax.checkpoint import CheckpointError
+
     args = build_parser().parse_args(argv)
     try:
         return run(args)
-    except (ValueError, TypeError) as e:
+    except (ValueError, TypeError, CheckpointError) as e:
         # configuration errors: one clear line, not a traceback from inside JAX
         print(f"mbpo-train: error: {e}", file=sys.stderr)
         return 2
@@ -71,12 +73,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def _resolve_config(args):
     from mbpo_jax import checkpoint
-    from mbpo_jax.config import MBPOConfig, override, preset
+    from mbpo_jax.config import PRESETS, MBPOConfig, override, preset
 
     if args.resume:
         saved = checkpoint.read_config(args.resume)
         run_info = saved.pop("run", {})
-        config = MBPOConfig.from_dict(saved)
+        config = saved = MBPOConfig.from_dict(saved)
         if args.env or args.preset or args.overrides:
             raise ValueError(
                 "--resume takes the saved configuration; only --total-steps may change"
@@ -84,24 +86,30 @@ def _resolve_config(args):
         seeds = run_info.get("seeds", [0])
         out = args.resume
     else:
-        name = args.preset or args.env or "hopper"
+        if args.env and not args.preset:
+            import envs
+
+            if args.env not in envs.names():
+                raise ValueError(f"unknown environment {args.env!r}; valid: {envs.names()}")
+        name = args.preset or (args.env if args.env in PRESETS else "hopper")
         config = preset(name)
         if args.env:
             config = dataclasses.replace(config, env=args.env)
         config = override(config, args.overrides)
         seeds = args.seeds
         out = args.out
+        saved = None
     if args.total_steps is not None:
         config = dataclasses.replace(config, total_steps=args.total_steps)
-    return config.validate(), seeds, out
+    return config.validate(), saved, seeds, out
 
 
 def run(args) -> int:
-    from mbpo_jax import checkpoint
+    from mbpo_jax import checkpoint, replay
     from mbpo_jax.logger import JsonlWriter
     from mbpo_jax.mbpo import MBPO
 
-    config, seeds, out = _resolve_config(args)
+    config, saved, seeds, out = _resolve_config(args)
     if out is None:
         raise ValueError("--out DIR is required (or --resume DIR)")
     algo = MBPO(config)
@@ -109,33 +117,42 @@ def run(args) -> int:
     ckpt_dir = os.path.join(out, "checkpoints")
 
     t0 = time.perf_counter()
-    state = algo.init(seeds)
-    start_epoch = 0
     if args.resume:
-        start_epoch, state = checkpoint.restore(ckpt_dir, state)
+        # restore with the saved shapes, then grow D_env if the run was extended
+        start_epoch, state = checkpoint.restore(ckpt_dir, MBPO(saved).init(seeds))
         if start_epoch >= num_epochs:
             print(f"run in {out} already has {start_epoch} epochs; raise --total-steps to extend")
             return 0
+        capacity = config.env_buffer_capacity
+        grown = jax.vmap(lambda b: replay.grow(b, capacity))(state.seeds.env_buffer)
+        state = state.replace(seeds=state.seeds.replace(env_buffer=grown))
+        if config != saved:
+            record = config.to_dict()
+            record["run"] = {"seeds": seeds}
+            checkpoint.write_config(out, record)
     else:
+        start_epoch = 0
+        state = algo.init(seeds)
         if os.path.exists(os.path.join(out, "metrics.jsonl")):
             raise ValueError(f"{out} already holds a run; use --resume {out} or another --out")
         record = config.to_dict()
         record["run"] = {"seeds": seeds}
         checkpoint.write_config(out, record)
-    compiled = jax.jit(algo._train_epoch, donate_argnums=0).lower(state).compile()
-    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(state)
     print(
         f"mbpo-train: {config.env}, {len(seeds)} seed(s), {num_epochs} epochs of "
-        f"{config.steps_per_epoch} steps; init+compile {compile_s:.1f}s on {jax.devices()[0]}"
+        f"{config.steps_per_epoch} steps on {jax.devices()[0]}; "
+        f"init {time.perf_counter() - t0:.1f}s"
     )
 
     writer = JsonlWriter(os.path.join(out, "metrics.jsonl"), append=bool(args.resume))
     progress = _Progress(num_epochs, start_epoch, disable=args.no_progress)
     split = None
+    first_call_s = 0.0
     try:
         for epoch in range(start_epoch, num_epochs):
             t_epoch = time.perf_counter()
-            state, metrics = compiled(state)
+            state, metrics = algo.train_epoch(state)
             metrics = jax.device_get(metrics)
             epoch_s = time.perf_counter() - t_epoch
             record = {
@@ -144,8 +161,10 @@ def run(args) -> int:
                 "time/epoch": epoch_s,
                 **metrics,
             }
-            if epoch == start_epoch:
-                record["time/compile"] = compile_s
+            # the first call of a process compiles; later epochs show the steady-state time
+            first_call_s = epoch_s if epoch == start_epoch else first_call_s
+            if epoch == start_epoch + 1:
+                record["time/compile"] = max(first_call_s - epoch_s, 0.0)
             if (epoch + 1) % config.eval_every == 0 or epoch + 1 == num_epochs:
                 t_eval = time.perf_counter()
                 key = jax.random.fold_in(jax.random.PRNGKey(args.eval_seed), epoch + 1)

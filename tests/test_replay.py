@@ -75,3 +75,17 @@ def test_bad_capacity_and_oversized_batch():
     buf = replay.init(_example(), capacity=2)
     with pytest.raises(ValueError, match="cannot insert 3"):
         replay.insert(buf, _batch(3))
+
+
+def test_grow_keeps_rows_in_order():
+    buf = replay.init(_example(), capacity=4)
+    buf = replay.insert(replay.insert(buf, _batch(3)), _batch(3, start=3))  # 4, 5, 2, 3; pos 2
+    big = replay.grow(buf, 7)
+    assert big.capacity == 7 and int(big.size) == 4 and int(big.pos) == 4
+    np.testing.assert_array_equal(np.asarray(big.data.reward), [2, 3, 4, 5, 0, 0, 0])
+    big = replay.insert(big, _batch(2, start=6))
+    np.testing.assert_array_equal(np.asarray(big.data.reward[:6]), [2, 3, 4, 5, 6, 7])
+    part = replay.grow(replay.insert(replay.init(_example(), 4), _batch(2)), 5)
+    np.testing.assert_array_equal(np.asarray(part.data.reward), [0, 1, 0, 0, 0])
+    with pytest.raises(ValueError, match="cannot shrink"):
+        replay.grow(buf, 3)

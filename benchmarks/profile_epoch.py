@@ -1,0 +1,152 @@
+"""Where an MBPO epoch's time goes: environment, model fitting, rollouts, SAC updates.
+
+For each seed count S, this builds the preset, runs the random-exploration epochs, then times
+(a) whole learning epochs of the fused `train_epoch` and (b) each phase compiled on its own
+(`MBPO.profile_components`), and reports each against its floor measured in the same process:
+
+- env: `steps_per_epoch` sequential physics steps of one environment per seed (the loop cannot
+  go faster than the simulator at batch S);
+- sac: the same number of updates of a bare SAC update (`SAC.update_many` alone, batches
+  pre-sampled), i.e. without buffer sampling and the epoch's bookkeeping;
+- rollout: the ensemble's forward passes alone (k x `rollout_batch_size` random-elite steps).
+
+    python benchmarks/profile_epoch.py --preset hopper --seeds 1,4,8,16 --out prof.json
+    python benchmarks/profile_epoch.py --preset hopper-cpu-quick --seeds 1 --epochs 1   # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+
+from mbpo_jax.config import override, preset
+from mbpo_jax.mbpo import MBPO
+from mbpo_jax.rollout import rollout_length
+
+
+def _time(fn, *args, repeats=3):
+    jax.block_until_ready(fn(*args))
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / repeats
+
+
+def floors(algo: MBPO, state) -> dict[str, float]:
+    cfg = algo.config
+    seeds = state.seeds
+    n = algo.steps_per_call
+
+    # physics only: the raw environment vmapped over seeds (and num_envs), n steps
+    env = algo.env
+    keys = jax.random.split(jax.random.PRNGKey(0), state.num_seeds * cfg.num_envs)
+    env_state = jax.vmap(env.reset)(keys)
+    actions = jnp.zeros((state.num_seeds * cfg.num_envs, env.action_size))
+
+    @jax.jit
+    def physics(s):
+        return jax.lax.scan(lambda s, _: (jax.vmap(env.step)(s, actions), None), s, None, n)[0]
+
+    # SAC updates only, on fixed pre-sampled batches
+    batches = jax.vmap(algo.sac_batches)(
+        seeds, jax.random.split(jax.random.PRNGKey(1), state.num_seeds)
+    )
+
+    @jax.jit
+    def sac_only(sac_state, batches):
+        def body(s, _):
+            return jax.vmap(algo.sac.update_many)(s, batches, seeds.key)[0], None
+
+        return jax.lax.scan(body, sac_state, None, n)[0]
+
+    # ensemble forward passes only: k random-elite steps from D_env states, no policy or buffer
+    learned = max(int(state.step) * cfg.num_envs - cfg.init_exploration_steps, 0)
+    k = int(rollout_length(cfg.rollout_schedule, jnp.int32(learned // cfg.steps_per_epoch)))
+    obs = seeds.env_buffer.data.obs[:, : cfg.rollout_batch_size]
+    obs = jnp.broadcast_to(obs[:, :1], (state.num_seeds, cfg.rollout_batch_size, obs.shape[-1]))
+    act = jnp.zeros((*obs.shape[:-1], env.action_size))
+
+    @jax.jit
+    def forward(model_state, obs):
+        def body(o, key):
+            step = lambda ms, o, a: algo.model.step(ms, o, a, key, mode="random_elite")[0]
+            return jax.vmap(step)(model_state, o, act), None
+
+        return jax.lax.scan(body, obs, jax.random.split(jax.random.PRNGKey(2), k))[0]
+
+    return {
+        "env": _time(physics, env_state),
+        "sac": _time(sac_only, seeds.sac, batches),
+        "rollout": _time(forward, seeds.model, obs),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="hopper")
+    p.add_argument("--seeds", default="1,4,8,16", help="comma-separated seed counts")
+    p.add_argument("--epochs", type=int, default=2, help="learning epochs timed")
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--out")
+    args = p.parse_args()
+    rows = []
+    for num_seeds in [int(s) for s in args.seeds.split(",")]:
+        cfg = override(preset(args.preset), args.overrides)
+        needed = cfg.init_exploration_steps + (args.epochs + 1) * cfg.steps_per_epoch
+        cfg = dataclasses.replace(cfg, total_steps=max(cfg.total_steps, needed)).validate()
+        algo = MBPO(cfg)
+        t0 = time.perf_counter()
+        state = algo.init(num_seeds)
+        fn = jax.jit(algo._train_epoch, donate_argnums=0).lower(state).compile()
+        compile_s = time.perf_counter() - t0
+        explore_epochs = -(-cfg.init_exploration_steps // cfg.steps_per_epoch)
+        for _ in range(explore_epochs):
+            state, _ = fn(state)
+        epoch_s = []
+        for _ in range(args.epochs):
+            t = time.perf_counter()
+            state, m = fn(state)
+            jax.block_until_ready(m)
+            epoch_s.append(time.perf_counter() - t)
+        split = algo.epoch_time_split(algo.profile_components(state))
+        floor = floors(algo, state)
+        floor_epoch = {
+            "env": floor["env"],
+            "sac": floor["sac"],
+            "rollout": floor["rollout"] * cfg.fits_per_epoch,
+        }
+        mem = jax.devices()[0].memory_stats() or {}
+        row = {
+            "preset": args.preset,
+            "seeds": num_seeds,
+            "device": str(jax.devices()[0].device_kind),
+            "compile_s": compile_s,
+            "epoch_s": min(epoch_s),
+            "epoch_s_all": epoch_s,
+            "split_s": split,
+            "floor_s": floor_epoch,
+            "peak_bytes": mem.get("peak_bytes_in_use"),
+        }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        del state, fn, algo
+    cols = ["S", "epoch s", "env", "(floor)", "fit", "rollout", "(floor)", "sac", "(floor)", "GB"]
+    print("\n" + " ".join(f"{c:>8}" for c in cols))
+    for r in rows:
+        s, f = r["split_s"], r["floor_s"]
+        vals = [r["epoch_s"], s["env"], f["env"], s["model_fit"], s["rollout"], f["rollout"]]
+        vals += [s["sac"], f["sac"], (r["peak_bytes"] or 0) / 2**30]
+        print(f"{r['seeds']:>8} " + " ".join(f"{v:8.2f}" for v in vals))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(rows, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

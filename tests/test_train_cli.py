@@ -1,0 +1,84 @@
+"""The `mbpo-train` command: outputs, resume, and clear errors on bad input."""
+
+import json
+import os
+
+import pytest
+
+from mbpo_jax.logger import read_jsonl
+from scripts.train import main
+
+
+def _text(*parts):
+    with open(os.path.join(*parts)) as f:
+        return f.read()
+
+
+QUICK = ["--preset", "point_mass", "--no-progress", "--set", "eval_episodes=4"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run"))
+    assert main([*QUICK, "--total-steps", "200", "--out", out, "--checkpoint-every", "1"]) == 0
+    return out
+
+
+def test_outputs(run_dir):
+    cfg = json.loads(_text(run_dir, "config.json"))
+    assert cfg["env"] == "point_mass" and cfg["run"]["seeds"] == [0]
+    assert cfg["eval_episodes"] == 4 and cfg["total_steps"] == 200
+    lines = read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
+    assert [r["epoch"] for r in lines] == [1, 2]
+    assert [r["env_steps"] for r in lines] == [100, 200]
+    last = lines[-1]
+    for key in ("eval/return_mean", "eval/return_std", "sac/critic_loss", "model/holdout_mse",
+                "rollout/length", "time/epoch", "buffer/env_size"):  # fmt: skip
+        assert key in last, key
+    assert len(last["eval/return_mean"]) == 1 and "time/compile" in lines[1]
+
+
+def test_resume_extends_and_refuses_overwrite(run_dir, capsys):
+    before = _text(run_dir, "metrics.jsonl")
+    # same --out without --resume: refused, nothing overwritten
+    assert main([*QUICK, "--total-steps", "200", "--out", run_dir]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert _text(run_dir, "metrics.jsonl") == before
+    assert main(["--resume", run_dir, "--total-steps", "300", "--no-progress"]) == 0
+    lines = read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
+    assert [r["epoch"] for r in lines] == [1, 2, 3]
+    assert main(["--resume", run_dir, "--set", "num_sac_updates=1"]) == 2
+    assert "only --total-steps may change" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--env", "nope"], "unknown environment 'nope'"),
+        (["--preset", "nope"], "unknown preset 'nope'"),
+        (["--set", "sac.nope=1"], "unknown SACConfig field 'nope'"),
+        (["--set", "real_ratio=2"], "real_ratio"),
+    ],
+)
+def test_bad_input_is_one_clear_line(argv, message, tmp_path, capsys):
+    assert main([*argv, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_missing_and_corrupt_checkpoints(run_dir, tmp_path, capsys):
+    assert main(["--resume", str(tmp_path / "absent")]) == 2
+    assert "config.json not found" in capsys.readouterr().err
+    # a run directory whose checkpoint files were damaged
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "config.json").write_text(_text(run_dir, "config.json"))
+    ckpt = broken / "checkpoints" / "1"
+    ckpt.mkdir(parents=True)
+    (ckpt / "_CHECKPOINT_METADATA").write_text("{not json")
+    assert main(["--resume", str(broken), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint" in err and "Traceback" not in err
+    (broken / "config.json").write_text("{")
+    assert main(["--resume", str(broken)]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
