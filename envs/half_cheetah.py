@@ -115,21 +115,23 @@ class HalfCheetah(MjxEnv):
 
         The simulator's forward term is the finite difference `(x_after - x_before) / dt` (the
         mean x-velocity over the 5 Euler substeps), but x is not observed. It is approximated
-        by the root x-velocity at the end of the step, `next_obs[8] = qvel[0]`. The error is
-        measured in tests/test_half_cheetah.py (typically a few tenths on random-action
-        transitions, since the velocity changes within the 0.05 s step). The control cost is exact.
+        by the trapezoid of the root x-velocities at the start and end of the step,
+        `(obs[8] + next_obs[8]) / 2`. On random-action transitions (tests/test_half_cheetah.py)
+        this errs by 0.15 on average against 0.24 for the end-of-step velocity `next_obs[8]`
+        alone (mean |x-velocity| 0.48 there): the velocity changes within the 0.05 s step. The
+        control cost is exact.
 
         Args:
-            obs: [..., 17] (unused).
+            obs: [..., 17].
             action: [..., 6].
             next_obs: [..., 17].
 
         Returns:
             reward [...], float32.
         """
-        del obs
         ctrl = self.ctrl_cost_weight * jnp.sum(jnp.square(action), axis=-1)
-        return self.forward_reward_weight * next_obs[..., _OBS_XVEL] - ctrl
+        x_velocity = 0.5 * (obs[..., _OBS_XVEL] + next_obs[..., _OBS_XVEL])
+        return self.forward_reward_weight * x_velocity - ctrl
 
     def termination_fn(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
         """HalfCheetah never terminates. Shapes: next_obs [..., 17] -> bool [...]."""

@@ -99,19 +99,19 @@ def test_reward_fns_on_real_transitions(rollout, run_env, flip):
     assert not np.asarray(flip.termination_fn(obs, action, next_obs)).any()
     assert not np.asarray(run_env.termination_fn(obs, action, next_obs)).any()
     # run reward: Gymnasium's is the finite difference (x1 - x0) / dt; reward_fn only sees the
-    # end-of-step velocity next_obs[8]. Compare with the simulator's run reward.
+    # velocities at the start and end of the step and uses their mean (trapezoid)
     ctrl = 0.1 * np.sum(action**2, axis=-1)
     true_run = traj["x_velocity"] - ctrl
     err = np.abs(np.asarray(run_env.reward_fn(obs, action, next_obs)) - true_run)
-    # the average of the start and end velocities (trapezoid) is the obvious alternative
-    trap = np.abs(0.5 * (obs[..., 8] + next_obs[..., 8]) - traj["x_velocity"])
+    end_only = np.abs(next_obs[..., 8] - traj["x_velocity"])  # the alternative approximation
     print(
         f"\n[halfcheetah] reward_fn forward-velocity approximation on {err.size} random-action "
-        f"transitions: |err| mean {err.mean():.3f}, 95% {np.quantile(err, 0.95):.3f}, "
-        f"max {err.max():.3f} (trapezoid of obs/next_obs velocity: mean {trap.mean():.3f}); "
+        f"transitions: trapezoid |err| mean {err.mean():.3f}, 95% {np.quantile(err, 0.95):.3f}, "
+        f"max {err.max():.3f} (end-of-step velocity only: mean {end_only.mean():.3f}); "
         f"|x velocity| mean {np.abs(traj['x_velocity']).mean():.3f}"
     )
-    assert err.mean() < 0.5
+    assert err.mean() < 0.3
+    assert err.mean() < end_only.mean()
 
 
 def test_flip_sign_from_model(flip):
