@@ -4,12 +4,14 @@ Both sides start from the same (qpos, qvel), set through Gymnasium's `set_state`
 `mj_forward`, like `MjxEnv._init_data`), and take the same actions.
 
 Tolerances. MJX runs in float32 (relative precision 1.2e-7) against MuJoCo's float64. The
-observations are O(1)-O(10) and the Newton solver stops on a float32 cost improvement, so a
-single step carries errors of order 1e-6 to 1e-5 (largest seen: 2e-5, printed by the test);
-`ONE_STEP_ATOL = 1e-4` leaves a 5x margin while still catching any modelling difference (a
-wrong frame skip, integrator, solver option or observation term moves the state by >= 1e-2).
+observations are O(1)-O(10) (velocities up to ~20 in contact) and the Newton solver stops on a
+float32 cost improvement, so one step carries errors of order 1e-6 to 1e-5, a relative 3e-6 of
+the largest entries in the worst case (largest seen on this CPU: 2.0e-6 Hopper, 6.1e-5
+HalfCheetah, printed by the test). `ONE_STEP_ATOL = 2e-4` leaves a 3x margin over the worst
+case while still catching any modelling difference (a wrong frame skip, integrator, solver
+option or observation term moves the state by >= 1e-2; the `fast` solver settings by ~0.3).
 Rewards are differences of positions over dt (0.008 s / 0.05 s), which amplifies the position
-error by 1/dt, so they get the same absolute tolerance on errors ~1e-6.
+error by 1/dt; they get the same absolute tolerance (errors seen ~1e-6).
 
 Horizon. Contacts make the dynamics chaotic: a float32 rounding difference grows with every
 impact. The multi-step test holds `TRAJ_ATOL = 1e-3` on every observation entry for
@@ -29,7 +31,7 @@ import pytest
 
 import envs
 
-ONE_STEP_ATOL = 1e-4
+ONE_STEP_ATOL = 2e-4
 TRAJ_ATOL = 1e-3
 HORIZON = {"hopper": 50, "halfcheetah": 3}
 N_STATES = 24
