@@ -39,16 +39,29 @@ def gymnasium_asset(filename: str) -> str:
 def apply_physics(mj_model: mujoco.MjModel, physics: str) -> mujoco.MjModel:
     """Sets the solver options of a physics mode on `mj_model` (in place) and returns it.
 
-    `faithful` keeps the model's own options (Gymnasium's, so the dynamics match Gymnasium up to
-    float32). `fast` trades fidelity for speed: a single Newton iteration with a short line
-    search, which on the locomotion models converges to nearly the same contact forces because
-    the previous step's solution is close (measured in benchmarks/RESULTS.md).
+    `faithful` keeps the model's own options (Gymnasium's: Newton solver, 100 iterations, 50
+    line-search iterations, tolerance 1e-8; RK4 for Hopper, Euler for HalfCheetah), so the
+    dynamics match Gymnasium up to float32 (tests/test_env_parity.py).
+
+    `fast` trades fidelity for speed: at most 4 Newton iterations with 8 line-search steps, and
+    semi-implicit Euler instead of RK4 (one dynamics evaluation per substep instead of four).
+    Under `vmap` the solver's while-loop runs until the slowest environment of the batch
+    converges, and in float32 the 1e-8 tolerance is often never met, so the iteration cap is
+    where the time goes. Measured on Hopper (24 floor-contact states, CPU, batch 24, one step
+    against Gymnasium; max abs obs error / steps per second):
+    faithful 3e-5 / 237; 1 iter + 4 ls, RK4: 0.40 / 1556; 1 iter + 4 ls, Euler: 2.7 / 8008;
+    4 iter + 8 ls, Euler (chosen): 0.29 / 1777. The chosen setting is both more accurate and
+    faster than capping the iterations alone; one iteration leaves the contact forces far from
+    converged. Errors of ~0.3 (in joint velocities, in contact) make `fast` unsuitable for
+    reproducing Gymnasium numbers; it is meant for throughput experiments.
     """
     if physics not in PHYSICS:
         raise ValueError(f"unknown physics {physics!r}; valid: {', '.join(PHYSICS)}")
     if physics == "fast":
-        mj_model.opt.iterations = 1
-        mj_model.opt.ls_iterations = 4
+        mj_model.opt.iterations = min(int(mj_model.opt.iterations), 4)
+        mj_model.opt.ls_iterations = min(int(mj_model.opt.ls_iterations), 8)
+        if mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
+            mj_model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
     return mj_model
 
 
