@@ -43,25 +43,25 @@ def apply_physics(mj_model: mujoco.MjModel, physics: str) -> mujoco.MjModel:
     line-search iterations, tolerance 1e-8; RK4 for Hopper, Euler for HalfCheetah), so the
     dynamics match Gymnasium up to float32 (tests/test_env_parity.py).
 
-    `fast` trades fidelity for speed: at most 4 Newton iterations with 8 line-search steps, and
-    semi-implicit Euler instead of RK4 (one dynamics evaluation per substep instead of four).
-    Under `vmap` the solver's while-loop runs until the slowest environment of the batch
-    converges, and in float32 the 1e-8 tolerance is often never met, so the iteration cap is
-    where the time goes. Measured on Hopper (24 floor-contact states, CPU, batch 24, one step
-    against Gymnasium; max abs obs error / steps per second):
-    faithful 3e-5 / 237; 1 iter + 4 ls, RK4: 0.40 / 1556; 1 iter + 4 ls, Euler: 2.7 / 8008;
-    4 iter + 8 ls, Euler (chosen): 0.29 / 1777. The chosen setting is both more accurate and
-    faster than capping the iterations alone; one iteration leaves the contact forces far from
-    converged. Errors of ~0.3 (in joint velocities, in contact) make `fast` unsuitable for
-    reproducing Gymnasium numbers; it is meant for throughput experiments.
+    `fast` caps the Newton solver at 4 iterations with 8 line-search steps and keeps the
+    model's integrator. Under `vmap` the solver's while-loop runs until the slowest environment
+    of the batch converges, and in float32 the 1e-8 tolerance is often never met, so the cap is
+    where the time goes; on these models 4 iterations already reach the converged contact
+    forces. Measured one step against Gymnasium from 24 floor-contact states (CPU shared with
+    other jobs, batch 24; max abs obs error / env steps per second):
+
+        Hopper       faithful 2.8e-5 / 237   4+8 (chosen) 2.8e-5 / 652
+                     1+4 0.40 / 1556         4+8 Euler 0.29 / 1777    1+4 Euler 2.7 / 8008
+        HalfCheetah  faithful 5.5e-5 / 147   1+4 32 / 3011
+
+    One iteration leaves the contact forces far from converged, and Euler instead of RK4 for
+    Hopper changes the dynamics by ~0.3 in a step; both were rejected.
     """
     if physics not in PHYSICS:
         raise ValueError(f"unknown physics {physics!r}; valid: {', '.join(PHYSICS)}")
     if physics == "fast":
         mj_model.opt.iterations = min(int(mj_model.opt.iterations), 4)
         mj_model.opt.ls_iterations = min(int(mj_model.opt.ls_iterations), 8)
-        if mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
-            mj_model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
     return mj_model
 
 
