@@ -52,7 +52,7 @@ def apply_physics(mj_model: mujoco.MjModel, physics: str) -> mujoco.MjModel:
 
         Hopper       faithful 2.8e-5 / 237   4+8 (chosen) 2.8e-5 / 652
                      1+4 0.40 / 1556         4+8 Euler 0.29 / 1777    1+4 Euler 2.7 / 8008
-        HalfCheetah  faithful 5.5e-5 / 147   1+4 32 / 3011
+        HalfCheetah  faithful 5.5e-5 / 147   4+8 (chosen) 5.5e-5 / 1279   1+4 32 / 3011
 
     One iteration leaves the contact forces far from converged, and Euler instead of RK4 for
     Hopper changes the dynamics by ~0.3 in a step; both were rejected.
