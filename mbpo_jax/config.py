@@ -304,6 +304,7 @@ PRESETS = {
     "ohob_cube": lambda: dataclasses.replace(
         _hopper(),
         env="ohob_cube",
+        episode_length=500,  # OHOBCube.episode_length: 10 s at 50 Hz
         rollout_schedule=(1, 20, 1, 5),
         total_steps=20_000,
         init_exploration_steps=2_000,

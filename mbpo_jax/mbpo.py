@@ -179,29 +179,42 @@ class MBPO:
         s = s.replace(model=model_state, model_buffer=model_buffer, key=key)
         return s, metrics
 
-    def _env_phase(self, s: SeedState, explore: jax.Array) -> tuple[SeedState, Metrics]:
-        """Algorithm 2 lines 4-5: one step of every training environment into D_env."""
-        key, key_act, key_rand = jax.random.split(s.key, 3)
-        obs = s.env_state.obs
-        policy_action = self.sac.act(s.sac.policy_params, obs, key_act, False)
-        random_action = jax.random.uniform(key_rand, policy_action.shape, minval=-1, maxval=1)
+    def _env_phase(self, seeds: SeedState, explore: jax.Array) -> tuple[SeedState, Metrics]:
+        """Algorithm 2 lines 4-5: one step of every training environment of every seed.
+
+        Takes the seed-batched states [S, ...]. The S * num_envs environments are stepped as one
+        flat batch rather than under a vmap over seeds: the auto-reset's `lax.cond` ("did any
+        episode end?") then sees one unbatched predicate and stays a real branch, so the reset's
+        physics runs only on the steps where an episode ended.
+        """
+        num_seeds = seeds.key.shape[0]
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(seeds.key)
+        obs = seeds.env_state.obs
+        policy_action = jax.vmap(lambda p, o, k: self.sac.act(p, o, k, False))(
+            seeds.sac.policy_params, obs, keys[:, 1]
+        )
+        random_action = jax.vmap(
+            lambda k: jax.random.uniform(k, policy_action.shape[1:], minval=-1, maxval=1)
+        )(keys[:, 2])
         action = jnp.where(explore, random_action, policy_action)
-        nstate = self.train_env.step(s.env_state, action)
+        flat = lambda x: x.reshape(-1, *x.shape[2:])
+        nstate = self.train_env.step(jax.tree.map(flat, seeds.env_state), flat(action))
+        nstate = jax.tree.map(lambda x: x.reshape(num_seeds, -1, *x.shape[1:]), nstate)
         done = nstate.done
         terminal = done * (1.0 - nstate.info["truncation"])
         transition = Transition(obs, action, nstate.reward, nstate.info["final_obs"], terminal)
-        ep_return = s.episode_return + nstate.reward
+        ep_return = seeds.episode_return + nstate.reward
         metrics = {
-            "train/return_sum": jnp.sum(jnp.where(done > 0, ep_return, 0.0)),
-            "train/episodes": jnp.sum(done),
+            "train/return_sum": jnp.sum(jnp.where(done > 0, ep_return, 0.0), axis=1),
+            "train/episodes": jnp.sum(done, axis=1),
         }
-        s = s.replace(
+        seeds = seeds.replace(
             env_state=nstate,
-            env_buffer=replay.insert(s.env_buffer, transition),
+            env_buffer=jax.vmap(replay.insert)(seeds.env_buffer, transition),
             episode_return=jnp.where(done > 0, 0.0, ep_return),
-            key=key,
+            key=keys[:, 0],
         )
-        return s, metrics
+        return seeds, metrics
 
     def sac_batches(self, s: SeedState, key: jax.Array) -> Transition:
         """G batches [G, B, ...], each `real_ratio` from D_env and the rest from D_model."""
@@ -254,7 +267,7 @@ class MBPO:
             fit_now = (~explore) & (learned % cfg.model_train_freq == 0)
             k = rollout_length(cfg.rollout_schedule, learned // cfg.steps_per_epoch)
             seeds, model_m = _cond(fit_now, vmap_seeds(self._model_phase), seeds, k)
-            seeds, env_m = vmap_seeds(self._env_phase)(seeds, explore)
+            seeds, env_m = self._env_phase(seeds, explore)
             seeds, sac_m = _cond(~explore, jax.vmap(self._sac_phase), seeds)
             flags = {"fit": fit_now.astype(jnp.float32), "learn": (~explore).astype(jnp.float32)}
             return (seeds, step + 1), (model_m, env_m, sac_m, flags)
@@ -347,7 +360,7 @@ class MBPO:
         env_step = per_step(lambda s: self._env_phase(s, jnp.bool_(False))[0])
         sac_step = per_step(lambda s: self._sac_phase(s)[0])
         fns = {
-            "env": (jax.jit(jax.vmap(env_step)), ()),
+            "env": (jax.jit(env_step), ()),
             "model_fit": (jax.jit(jax.vmap(fit_only)), ()),
             "rollout": (jax.jit(jax.vmap(rollout_only, in_axes=(0, None))), (k,)),
             "sac": (jax.jit(jax.vmap(sac_step)), ()),
