@@ -18,6 +18,15 @@ case "$part" in
     timeout 200 python3 benchmarks/profile_epoch.py --preset hopper --seeds "${SEEDS:-1,8}" --epochs 1 --out "$OUT/profile.json" 2>&1 | tee "$OUT/profile.log" | grep -v warp | tail -6
     timeout 150 python3 benchmarks/model_throughput.py --repeats 3 --out "$OUT/model.json" 2>&1 | tee "$OUT/model.log" | tail -6
     ;;
+  main)
+    # the session's most important figures in one call: SAC latency, then a Hopper MBPO run
+    python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())"
+    timeout 90 python3 benchmarks/sac_update.py --updates 200 --repeats 5 --seeds 1 8 --out "$OUT/sac_update.json" 2>&1 | tee "$OUT/sac_update.log" | tail -8
+    timeout "${TRAIN_S:-420}" python3 -m scripts.train --no-progress --out "$OUT/run" --env hopper \
+      --seeds "${SEEDS:-4}" --profile-every 10 --checkpoint-every 0 \
+      --set eval_every=5 --set eval_episodes=20 2>&1 | grep -v warp | tee "$OUT/train.log" | tail -40
+    timeout 60 python3 benchmarks/model_throughput.py --repeats 2 --out "$OUT/model.json" 2>&1 | tee "$OUT/model.log" | tail -6
+    ;;
   train)
     # usage: gpu_run.sh train SECONDS mbpo-train-args...
     secs=$1; shift
