@@ -197,9 +197,11 @@ class MBPO:
             lambda k: jax.random.uniform(k, policy_action.shape[1:], minval=-1, maxval=1)
         )(keys[:, 2])
         action = jnp.where(explore, random_action, policy_action)
-        flat = lambda x: x.reshape(-1, *x.shape[2:])
+        n = self.config.num_envs
+        # explicit sizes: some MJX leaves are empty ([.., 0, ..]), which -1 cannot resolve
+        flat = lambda x: x.reshape(num_seeds * n, *x.shape[2:])
         nstate = self.train_env.step(jax.tree.map(flat, seeds.env_state), flat(action))
-        nstate = jax.tree.map(lambda x: x.reshape(num_seeds, -1, *x.shape[1:]), nstate)
+        nstate = jax.tree.map(lambda x: x.reshape(num_seeds, n, *x.shape[1:]), nstate)
         done = nstate.done
         terminal = done * (1.0 - nstate.info["truncation"])
         transition = Transition(obs, action, nstate.reward, nstate.info["final_obs"], terminal)
