@@ -122,3 +122,24 @@ def test_learns_point_mass_better_than_random(run):
           f"trained {after} after {EPOCHS * 100} steps")  # fmt: skip
     # every seed closes at least 40% of the gap between random and optimal (seen: 70%, 50%)
     assert np.all(after > rnd + 0.4 * (opt - rnd))
+
+
+@pytest.mark.parametrize("name", ["hopper-cpu-quick"])
+def test_mjx_epoch_traces_with_stable_structure(name):
+    """The epoch traces on a real MJX env (2 seeds) and returns a state of the same structure,
+    so the second epoch reuses the compiled program. Tracing only: no XLA compile."""
+    import dataclasses
+
+    from mbpo_jax.mbpo import TrainState
+
+    cfg = dataclasses.replace(preset(name), rollout_batch_size=64).validate()
+    algo = MBPO(cfg)
+    keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
+    seeds = jax.eval_shape(algo._init_seeds, keys)
+    scalar = jax.ShapeDtypeStruct((), jnp.int32)
+    state = TrainState(seeds=seeds, step=scalar, epoch=scalar)
+    new_state, metrics = jax.eval_shape(algo._train_epoch, state)
+    assert jax.tree.structure(new_state) == jax.tree.structure(state)
+    for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(state), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+    assert metrics["train/return"].shape == (2,)
