@@ -94,6 +94,12 @@ class MBPO:
 
     config: MBPOConfig
 
+    def __post_init__(self) -> None:
+        # Build the components now, outside any trace: an environment first constructed inside
+        # a jitted method would keep tracers (MJX model arrays) as attributes.
+        for name in ("env", "train_env", "model", "sac"):
+            getattr(self, name)
+
     # --- components (built once, cached on the instance) -------------------------------
     @functools.cached_property
     def env(self) -> Env:

@@ -130,14 +130,11 @@ def test_mjx_epoch_traces_with_stable_structure(name):
     so the second epoch reuses the compiled program. Tracing only: no XLA compile."""
     import dataclasses
 
-    from mbpo_jax.mbpo import TrainState
-
     cfg = dataclasses.replace(preset(name), rollout_batch_size=64).validate()
     algo = MBPO(cfg)
-    keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
-    seeds = jax.eval_shape(algo._init_seeds, keys)
-    scalar = jax.ShapeDtypeStruct((), jnp.int32)
-    state = TrainState(seeds=seeds, step=scalar, epoch=scalar)
+    with jax.checking_leaks():  # the env must not be built inside the jitted init
+        state = algo.init(seeds=[0, 1])
+    algo.env.reset(jax.random.PRNGKey(0))
     new_state, metrics = jax.eval_shape(algo._train_epoch, state)
     assert jax.tree.structure(new_state) == jax.tree.structure(state)
     for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(state), strict=True):
