@@ -23,6 +23,12 @@ def _manager(directory: str, max_to_keep: int | None = 3) -> ocp.CheckpointManag
     return ocp.CheckpointManager(os.path.abspath(directory), options=options)
 
 
+def _payload(leaves: list[Any]) -> dict[str, Any]:
+    # Orbax cannot store zero-size arrays (MJX data has some, e.g. no actuator activations);
+    # they carry no information, so only the non-empty leaves are written, keyed by position.
+    return {f"{i:05d}": x for i, x in enumerate(leaves) if x.size > 0}
+
+
 def save(directory: str, step: int, state: Any, max_to_keep: int | None = 3) -> None:
     """Writes `state` as checkpoint `step` under `directory` (blocking until it is on disk).
 
@@ -30,7 +36,7 @@ def save(directory: str, step: int, state: Any, max_to_keep: int | None = 3) -> 
     complete, so a crash mid-save never loses the last good checkpoint.
     """
     with _manager(directory, max_to_keep) as mngr:
-        mngr.save(step, args=ocp.args.StandardSave(state))
+        mngr.save(step, args=ocp.args.StandardSave(_payload(jax.tree.leaves(state))))
         mngr.wait_until_finished()
 
 
@@ -63,15 +69,17 @@ def restore(directory: str, target: Any, step: int | None = None) -> tuple[int, 
         step = mngr.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no complete checkpoint in {directory!r}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+        leaves, treedef = jax.tree.flatten(target)
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _payload(leaves))
         try:
-            state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+            stored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
         except Exception as e:  # orbax raises many types for a damaged or mismatched tree
             raise CheckpointError(
                 f"checkpoint {step} in {directory!r} is corrupt or does not match this "
                 f"configuration: {type(e).__name__}: {e}"
             ) from e
-    return int(step), state
+    restored = [stored.get(f"{i:05d}", x) for i, x in enumerate(leaves)]
+    return int(step), jax.tree.unflatten(treedef, restored)
 
 
 def write_config(directory: str, config_dict: dict[str, Any]) -> None:

@@ -1,0 +1,47 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbpo_jax import checkpoint
+
+
+def _state(seed=0):
+    k = jax.random.PRNGKey(seed)
+    return {
+        "w": jax.random.normal(k, (3, 4)),
+        "step": jnp.int32(7 + seed),
+        "empty": jnp.zeros((2, 0, 5)),  # MJX data has zero-size leaves
+        "nested": (jnp.arange(5), {"key": k}),
+    }
+
+
+def test_round_trip_with_empty_leaves(tmp_path):
+    checkpoint.save(str(tmp_path), 3, _state(0))
+    checkpoint.save(str(tmp_path), 5, _state(1))
+    assert checkpoint.latest_step(str(tmp_path)) == 5
+    step, got = checkpoint.restore(str(tmp_path), _state(9))
+    assert step == 5
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(_state(1)), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    step, got = checkpoint.restore(str(tmp_path), _state(9), step=3)
+    assert step == 3 and int(got["step"]) == 7
+
+
+def test_missing_mismatched_and_corrupt(tmp_path):
+    with pytest.raises(checkpoint.CheckpointError, match="does not exist"):
+        checkpoint.restore(str(tmp_path / "nope"), _state())
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(checkpoint.CheckpointError, match="no complete checkpoint"):
+        checkpoint.restore(str(tmp_path / "empty"), _state())
+    checkpoint.save(str(tmp_path / "a"), 1, _state())
+    bigger = {**_state(), "w": jnp.zeros((5, 4))}
+    with pytest.raises(checkpoint.CheckpointError, match="does not match"):
+        checkpoint.restore(str(tmp_path / "a"), bigger)
+    # damage every stored file of the checkpoint
+    for f in (tmp_path / "a" / "1").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
+        checkpoint.restore(str(tmp_path / "a"), _state())
