@@ -135,7 +135,8 @@ class MBPO:
         if not seeds:
             raise ValueError("at least one seed is needed")
         keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-        return TrainState(seeds=self._init_seeds(keys), step=jnp.int32(0), epoch=jnp.int32(0))
+        state = TrainState(seeds=self._init_seeds(keys), step=jnp.int32(0), epoch=jnp.int32(0))
+        return commit(state)
 
     @functools.partial(jax.jit, static_argnums=0)
     def _init_seeds(self, keys: jax.Array) -> SeedState:
@@ -394,6 +395,16 @@ class MBPO:
 
 
 # --- helpers --------------------------------------------------------------------------------------
+def commit(state: TrainState) -> TrainState:
+    """Places every leaf on the default device as a committed array.
+
+    A jitted epoch's outputs are committed; a fresh or restored state may not be, and jit keys
+    its cache on that, so without this the second epoch (or the first after a resume) compiles
+    the whole program again.
+    """
+    return jax.device_put(state, jax.devices()[0])
+
+
 def _as_dict(metrics: Any) -> dict[str, jax.Array]:
     if isinstance(metrics, dict):
         return metrics

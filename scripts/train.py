@@ -107,7 +107,7 @@ def _resolve_config(args):
 def run(args) -> int:
     from mbpo_jax import checkpoint, replay
     from mbpo_jax.logger import JsonlWriter
-    from mbpo_jax.mbpo import MBPO
+    from mbpo_jax.mbpo import MBPO, commit
 
     config, saved, seeds, out = _resolve_config(args)
     if out is None:
@@ -125,7 +125,7 @@ def run(args) -> int:
             return 0
         capacity = config.env_buffer_capacity
         grown = jax.vmap(lambda b: replay.grow(b, capacity))(state.seeds.env_buffer)
-        state = state.replace(seeds=state.seeds.replace(env_buffer=grown))
+        state = commit(state.replace(seeds=state.seeds.replace(env_buffer=grown)))
         if config != saved:
             record = config.to_dict()
             record["run"] = {"seeds": seeds}

@@ -11,7 +11,7 @@ import pytest
 
 from mbpo_jax import checkpoint
 from mbpo_jax.config import preset
-from mbpo_jax.mbpo import MBPO
+from mbpo_jax.mbpo import MBPO, commit
 
 EPOCHS = 8
 
@@ -92,8 +92,9 @@ def test_resume_continues_exactly(run, tmp_path):
     checkpoint.save(str(tmp_path), 2, states[2])
     step, restored = checkpoint.restore(str(tmp_path), algo.init(seeds=[0, 1]))
     assert step == 2
-    restored, _ = algo.train_epoch(restored)
+    restored, _ = algo.train_epoch(commit(restored))
     restored, m4 = algo.train_epoch(restored)
+    assert algo._train_epoch_jit._cache_size() == 1  # a resumed state reuses the program
     for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(states[4]), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for name, v in m4.items():
