@@ -27,6 +27,15 @@ case "$part" in
       --set eval_every=5 --set eval_episodes=20 2>&1 | grep -v warp | tee "$OUT/train.log" | tail -40
     timeout 60 python3 benchmarks/model_throughput.py --repeats 2 --out "$OUT/model.json" 2>&1 | tee "$OUT/model.log" | tail -6
     ;;
+  throughput)
+    # the component benchmarks of issues 2-5, each capped so the call ends inside its budget
+    python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())"
+    timeout 70 python3 benchmarks/model_throughput.py --repeats 2 --out "$OUT/model.json" 2>&1 | tee "$OUT/model.log" | tail -6
+    timeout "${ENV_S:-280}" python3 benchmarks/env_throughput.py --batch-sizes 1 128 4096 \
+      --physics faithful fast --steps 100 --repeats 2 --out "$OUT/env.json" 2>&1 | grep -v warp \
+      | tee "$OUT/env.log" | grep -E "^\| |^#"
+    timeout 70 python3 benchmarks/sac_update.py --updates 200 --repeats 5 --seeds 1 8 --out "$OUT/sac_update.json" 2>&1 | tee "$OUT/sac_update.log" | tail -8
+    ;;
   train)
     # usage: gpu_run.sh train SECONDS mbpo-train-args...
     secs=$1; shift
