@@ -55,10 +55,15 @@ class EnsembleDense(nn.Module):
 
     features: int
     num_members: int
+    shared_input: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        """[M, ..., in] (one input per member) -> [M, ..., features]."""
+        """[M, ..., in] (one input per member) -> [M, ..., features].
+
+        With `shared_input`, x is [..., in], the same for every member: the M kernels then act
+        as one [in, M * features] matmul instead of a batched one over a broadcast copy.
+        """
         kernel = self.param(
             "kernel",
             # batch_axis=0 so the fan-in is that of one member, not M times it.
@@ -66,7 +71,7 @@ class EnsembleDense(nn.Module):
             (self.num_members, x.shape[-1], self.features),
         )
         bias = self.param("bias", nn.initializers.zeros, (self.num_members, self.features))
-        y = jnp.einsum("m...i,mio->m...o", x, kernel)
+        y = jnp.einsum("...i,mio->m...o" if self.shared_input else "m...i,mio->m...o", x, kernel)
         return y + bias.reshape((self.num_members,) + (1,) * (y.ndim - 2) + (self.features,))
 
 
@@ -84,13 +89,18 @@ class EnsembleMLP(nn.Module):
     output_size: int
     num_members: int
     activation: Activation = nn.relu
+    shared_input: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        """[M, ..., in] -> [M, ..., output_size]."""
+        """[M, ..., in] (or [..., in] with `shared_input`) -> [M, ..., output_size]."""
         for i, width in enumerate(self.hidden_sizes):
-            x = self.activation(EnsembleDense(width, self.num_members, name=f"hidden_{i}")(x))
-        return EnsembleDense(self.output_size, self.num_members, name="out")(x)
+            layer = EnsembleDense(
+                width, self.num_members, self.shared_input and i == 0, name=f"hidden_{i}"
+            )
+            x = self.activation(layer(x))
+        shared_out = self.shared_input and not self.hidden_sizes
+        return EnsembleDense(self.output_size, self.num_members, shared_out, name="out")(x)
 
 
 class TwinQ(nn.Module):
@@ -122,9 +132,10 @@ class TwinQ(nn.Module):
             [M, ...] Q values.
         """
         x = jnp.concatenate([obs, action], axis=-1)
-        if not per_member:
-            x = jnp.broadcast_to(x, (self.num_members, *x.shape))
-        q = EnsembleMLP(self.hidden_sizes, 1, self.num_members, self.activation, name="mlp")(x)
+        mlp = EnsembleMLP(
+            self.hidden_sizes, 1, self.num_members, self.activation, not per_member, name="mlp"
+        )
+        q = mlp(x)
         return q[..., 0]
 
 
