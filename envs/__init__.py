@@ -1,7 +1,7 @@
 """MJX environments with Brax's `Env` interface.
 
-    env = envs.make("hopper")                       # or halfcheetah, halfcheetah_flip, ohob_cube
-    train_env = envs.wrap_for_training(env, 1000)   # resampling auto-reset, batched
+env = envs.make("hopper")                       # or halfcheetah, halfcheetah_flip, ohob_cube
+train_env = envs.wrap_for_training(env, 1000)   # resampling auto-reset, batched
 """
 
 from __future__ import annotations

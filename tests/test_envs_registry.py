@@ -7,7 +7,7 @@ import envs
 
 
 def test_unknown_name_lists_valid():
-    with pytest.raises(ValueError, match="valid: .*hopper"):
+    with pytest.raises(ValueError, match=r"valid: .*hopper"):
         envs.make("hoppr")
 
 
