@@ -33,6 +33,7 @@ import jax
 import numpy as np
 
 import envs
+from mbpo_jax import brax_compat
 from mbpo_jax.agents import SACAgent, SACAgentConfig
 from mbpo_jax.sac import SACConfig
 
@@ -83,21 +84,8 @@ def run_project(a, env) -> dict:
     }
 
 
-def _brax_jax_compat() -> None:
-    """brax 0.14's train calls `jax.device_put_replicated`, removed in JAX 0.10: a drop-in."""
-    try:
-        jax.device_put_replicated  # noqa: B018
-    except AttributeError:
-
-        def device_put_replicated(x, devices):
-            stacked = jax.tree.map(lambda v: jax.numpy.stack([v] * len(devices)), x)
-            return jax.device_put(stacked, devices[0]) if len(devices) == 1 else stacked
-
-        jax.device_put_replicated = device_put_replicated
-
-
 def run_brax(a, env) -> dict:
-    _brax_jax_compat()
+    brax_compat.patch_jax()
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as sac_train
 

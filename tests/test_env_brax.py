@@ -19,6 +19,7 @@ from brax.envs.wrappers import training as brax_training
 from brax.training.agents.sac import train as sac
 
 import envs
+from mbpo_jax import brax_compat
 
 MJX_ENVS = ["hopper", "halfcheetah", "halfcheetah_flip"]
 
@@ -45,15 +46,11 @@ def test_brax_registry_builds_our_envs():
         assert isinstance(env, envs.MjxEnv)
 
 
-def _device_put_replicated(x, devices):
-    """Stand-in for `jax.device_put_replicated`, which brax 0.14's SAC still calls but the
-    installed jax (0.10) has removed: a leading device axis that `jax.pmap` then shards."""
-    return jax.tree.map(lambda a: jax.numpy.stack([jax.numpy.asarray(a)] * len(devices)), x)
-
-
 def test_brax_sac_runs_on_halfcheetah(monkeypatch):
     # brax/jax version skew, not an env issue: patched for this test only
-    monkeypatch.setattr(jax, "device_put_replicated", _device_put_replicated, raising=False)
+    monkeypatch.setattr(
+        jax, "device_put_replicated", brax_compat.device_put_replicated, raising=False
+    )
     env = envs.make("halfcheetah")
     metrics_seen = []
     train = functools.partial(
