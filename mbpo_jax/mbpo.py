@@ -168,23 +168,30 @@ class MBPO:
     def _model_phase(self, s: SeedState, k: jax.Array) -> tuple[SeedState, Metrics]:
         """Algorithm 2 lines 3 and 6-9: fit the ensemble, refill D_model with k-step rollouts."""
         key, key_fit, key_roll = jax.random.split(s.key, 3)
-        model_state, fit_metrics = self.model.fit(s.model, s.env_buffer, key_fit)
+        s, fit_metrics = self._fit(s, key_fit)
+        s, roll_metrics = self._rollout(s, k, key_roll)
+        return s.replace(key=key), {**fit_metrics, **roll_metrics}
+
+    def _fit(self, s: SeedState, key: jax.Array) -> tuple[SeedState, Metrics]:
+        model_state, fit_metrics = self.model.fit(s.model, s.env_buffer, key)
+        metrics = {f"model/{n}": _scalar(v) for n, v in _as_dict(fit_metrics).items()}
+        return s.replace(model=model_state), metrics
+
+    def _rollout(self, s: SeedState, k: jax.Array, key: jax.Array) -> tuple[SeedState, Metrics]:
         model_buffer, roll = branched_rollout(
             self.model,
-            model_state,
+            s.model,
             self.sac,
             s.sac.policy_params,
             s.env_buffer,
             s.model_buffer,
             self.env.termination_fn,
-            key_roll,
+            key,
             batch_size=self.config.rollout_batch_size,
             length=k,
         )
-        metrics = {f"model/{n}": _scalar(v) for n, v in _as_dict(fit_metrics).items()}
-        metrics.update({f"rollout/{n}": _scalar(v) for n, v in roll._asdict().items()})
-        s = s.replace(model=model_state, model_buffer=model_buffer, key=key)
-        return s, metrics
+        metrics = {f"rollout/{n}": _scalar(v) for n, v in roll._asdict().items()}
+        return s.replace(model_buffer=model_buffer), metrics
 
     def _env_phase(self, seeds: SeedState, explore: jax.Array) -> tuple[SeedState, Metrics]:
         """Algorithm 2 lines 4-5: one step of every training environment of every seed.
@@ -347,17 +354,10 @@ class MBPO:
         k = rollout_length(cfg.rollout_schedule, learned // cfg.steps_per_epoch)
 
         def fit_only(s):
-            key, sub = jax.random.split(s.key)
-            model_state, _ = self.model.fit(s.model, s.env_buffer, sub)
-            return s.replace(model=model_state, key=key)
+            return self._fit(s, s.key)[0]
 
         def rollout_only(s, k):
-            buf, _ = branched_rollout(
-                self.model, s.model, self.sac, s.sac.policy_params, s.env_buffer,
-                s.model_buffer, self.env.termination_fn, s.key,
-                batch_size=cfg.rollout_batch_size, length=k,
-            )  # fmt: skip
-            return s.replace(model_buffer=buf)
+            return self._rollout(s, k, s.key)[0]
 
         def per_step(phase):
             # scanned like in the epoch, so per-call dispatch does not inflate the figure
