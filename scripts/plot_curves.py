@@ -1,0 +1,109 @@
+"""`python -m scripts.plot_curves`: learning curves from run directories' metrics.jsonl.
+
+Each run (an `mbpo-train` or `scripts.plan` output directory, or a metrics.jsonl file) becomes
+one line: the mean over seeds of `eval/return_mean` against `env_steps`, with a band of one
+standard deviation across seeds. Records without an evaluation are skipped.
+
+    python -m scripts.plot_curves runs/hopper runs/pets_ohob --out curves.png
+    python -m scripts.plot_curves runs/hopper --summary        # the table only, no figure
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+
+def load_curve(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """Reads one run's evaluation curve.
+
+    Args:
+        path: a run directory holding metrics.jsonl, or the file itself.
+
+    Returns:
+        (steps, returns): steps [T] of the evaluated epochs, returns [T, S] per seed.
+
+    Raises:
+        FileNotFoundError: no metrics.jsonl at `path`.
+        ValueError: the file holds no evaluation record or a malformed line (its number named).
+    """
+    file = os.path.join(path, "metrics.jsonl") if os.path.isdir(path) else path
+    if not os.path.isfile(file):
+        raise FileNotFoundError(f"{path}: no metrics.jsonl")
+    steps, returns = [], []
+    with open(file) as f:
+        for number, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{file}:{number}: not JSON ({e.msg})") from e
+            if "eval/return_mean" in record:
+                steps.append(record["env_steps"])
+                returns.append(np.atleast_1d(np.asarray(record["eval/return_mean"], float)))
+    if not steps:
+        raise ValueError(f"{file}: no evaluation records (eval/return_mean)")
+    return np.asarray(steps), np.stack(returns)
+
+
+def summary(label: str, steps: np.ndarray, returns: np.ndarray) -> str:
+    """One Markdown table row: the run, its last evaluation and its best seed-mean."""
+    mean = returns.mean(axis=1)
+    best = int(np.argmax(mean))
+    return (
+        f"| {label} | {steps[-1]} | {mean[-1]:.1f} +- {returns[-1].std():.1f} "
+        f"| {returns.shape[1]} | {mean[best]:.1f} at {steps[best]} |"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="plot_curves", description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", help="run directories or metrics.jsonl files")
+    p.add_argument("--labels", nargs="+", help="legend labels (default: the paths)")
+    p.add_argument("--out", default="curves.png", help="figure file (png, pdf, svg)")
+    p.add_argument("--title", default="")
+    p.add_argument("--summary", action="store_true", help="print the table only")
+    args = p.parse_args(argv)
+    labels = args.labels or args.runs
+    if len(labels) != len(args.runs):
+        p.error(f"{len(labels)} labels for {len(args.runs)} runs")
+    try:
+        curves = [load_curve(r) for r in args.runs]
+    except (OSError, ValueError) as e:
+        print(f"plot_curves: {e}", file=sys.stderr)
+        return 2
+    print("| run | env steps | last eval return (mean +- std over seeds) | seeds | best mean |")
+    print("|---|---|---|---|---|")
+    for label, (steps, returns) in zip(labels, curves, strict=True):
+        print(summary(label, steps, returns))
+    if args.summary:
+        return 0
+
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; no display on servers
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, (steps, returns) in zip(labels, curves, strict=True):
+        mean, std = returns.mean(axis=1), returns.std(axis=1)
+        ax.plot(steps, mean, label=f"{label} ({returns.shape[1]} seeds)")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+    ax.set_xlabel("environment steps (per seed)")
+    ax.set_ylabel("evaluation return")
+    ax.set_title(args.title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=120)
+    print(f"plot_curves: wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

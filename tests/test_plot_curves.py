@@ -1,0 +1,44 @@
+"""scripts.plot_curves: reading metrics.jsonl, the summary figures, clear errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from scripts import plot_curves
+
+
+def _write(path, records):
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+
+
+def test_curve_skips_unevaluated_records_and_keeps_seeds(tmp_path):
+    _write(
+        tmp_path / "metrics.jsonl",
+        [
+            {"epoch": 1, "env_steps": 1000},
+            {"epoch": 2, "env_steps": 2000, "eval/return_mean": [1.0, 3.0]},
+            {"epoch": 3, "env_steps": 3000, "eval/return_mean": [5.0, 9.0]},
+        ],
+    )
+    steps, returns = plot_curves.load_curve(str(tmp_path))
+    np.testing.assert_array_equal(steps, [2000, 3000])
+    assert returns.shape == (2, 2)
+    row = plot_curves.summary("run", steps, returns)
+    # last: mean 7, population std over the two seeds 2; best mean 7 at 3000
+    assert "| 3000 | 7.0 +- 2.0 | 2 | 7.0 at 3000 |" in row
+
+
+def test_plot_is_written(tmp_path):
+    _write(tmp_path / "metrics.jsonl", [{"env_steps": s, "eval/return_mean": [s]} for s in (1, 2)])
+    out = tmp_path / "c.png"
+    assert plot_curves.main([str(tmp_path), "--out", str(out)]) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_errors_name_the_problem(tmp_path, capsys):
+    assert plot_curves.main([str(tmp_path / "missing")]) == 2
+    assert "no metrics.jsonl" in capsys.readouterr().err
+    (tmp_path / "metrics.jsonl").write_text('{"env_steps": 1}\n{broken\n')
+    with pytest.raises(ValueError, match=r"metrics.jsonl:2: not JSON"):
+        plot_curves.load_curve(str(tmp_path))
