@@ -10,6 +10,7 @@ set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
 RES=/tmp/res
+export RES  # for command lines given as PART (the last case below)
 rm -rf "$RES" && mkdir -p "$OUT" "$RES"
 trap 'tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null' EXIT
 nvidia-smi 2>/dev/null --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$RES/gpu.txt"
@@ -68,6 +69,16 @@ case "$part" in
       | tail -4
     timeout "${PLAN_S:-80}" python3 -m scripts.plan --algo pets --env halfcheetah --seeds 0 1 2 \
       --epochs 10 --episode-length 1000 --out "$RES/pets_cheetah" 2>&1 | grep -v warp | tail -4
+    ;;
+  xla)
+    # env steps/s of Hopper at the 4-seed MBPO training batch under XLA flag variants, each in
+    # its own process (XLA reads the flags once); an unknown flag aborts only its own row
+    for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
+      "--xla_gpu_graph_min_graph_size=1" "--xla_gpu_triton_gemm_any=true"; do
+      echo "# XLA_FLAGS='$flags'"
+      XLA_FLAGS="$flags" timeout 70 python3 benchmarks/env_throughput.py --envs hopper \
+        --batch-sizes 4 --physics fast faithful --steps 50 --repeats 2 2>&1 | grep -E "^# hopper"
+    done
     ;;
   train_bg)
     # usage: gpu_run.sh train_bg SECONDS mbpo-train-args...: start the run, follow it SECONDS

@@ -244,9 +244,11 @@ def _hopper() -> MBPOConfig:
 
 
 def _halfcheetah(env: str) -> MBPOConfig:
-    # MBPO HalfCheetah: k = 1 throughout, G = 40, target entropy -3, 400 epochs.
+    # MBPO HalfCheetah: k = 1 throughout, G = 40, target entropy -3, 400 epochs; "fast"
+    # physics as for Hopper.
     return MBPOConfig(
         env=env,
+        physics="fast",
         rollout_schedule=(20, 100, 1, 1),
         num_sac_updates=40,
         total_steps=400_000,

@@ -43,9 +43,9 @@ GYM_ID = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5"}
 class _Case:
     """An MJX env, its jitted batched functions and the matching Gymnasium env (compiled once)."""
 
-    def __init__(self, name: str):
+    def __init__(self, name: str, physics: str = "faithful"):
         self.name = name
-        self.env = envs.make(name)
+        self.env = envs.make(name, physics=physics)
         self.reset_to = jax.jit(jax.vmap(self.env.reset_to))
         self.step = jax.jit(jax.vmap(self.env.step))
         self.gym = gym.make(GYM_ID[name]).unwrapped
@@ -96,6 +96,12 @@ def case(request):
     return _Case(request.param)
 
 
+@pytest.mark.parametrize("name", ["hopper", "halfcheetah"])
+def test_fast_physics_one_step_matches_gymnasium(name):
+    # `physics="fast"` (the training presets' setting) must keep the one-step fidelity
+    test_one_step_matches_gymnasium(_Case(name, physics="fast"))
+
+
 def test_one_step_matches_gymnasium(case):
     rng = np.random.default_rng(1)
     qpos, qvel = case.random_states(rng, N_STATES)
@@ -105,7 +111,7 @@ def test_one_step_matches_gymnasium(case):
     obs_err = np.abs(obs_m - obs_g).max()
     rew_err = np.abs(rew_m - rew_g).max()
     print(
-        f"\n[{case.name}] one step, {N_STATES} states ({(ncon > 0).sum()} in floor contact): "
+        f"\n[{case.name}, {case.env.physics}] one step, {N_STATES} states ({(ncon > 0).sum()} in floor contact): "
         f"max |obs err| {obs_err:.2e}, max |reward err| {rew_err:.2e}, "
         f"termination mismatches {(term_m != term_g).sum()}"
     )
