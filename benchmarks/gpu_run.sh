@@ -54,30 +54,44 @@ case "$part" in
     timeout 70 python3 benchmarks/sac_update.py --updates 200 --repeats 5 --seeds 1 8 --out "$RES/sac_update.json" 2>&1 | tee "$RES/sac_update.log" | tail -8
     ;;
   bench)
-    # issues 2-5 and 8 in one call: component benchmarks, then the planners' learning runs
-    timeout 60 python3 benchmarks/sac_update.py --updates 200 --repeats 5 --seeds 1 8 \
-      --out "$RES/sac_update.json" 2>&1 | tee "$RES/sac_update.log" | tail -5
-    timeout 60 python3 benchmarks/model_throughput.py --repeats 2 --out "$RES/model.json" 2>&1 \
-      | tee "$RES/model.log" | tail -6
-    timeout "${ENV_S:-170}" python3 benchmarks/env_throughput.py --envs hopper halfcheetah \
-      ohob_cube --batch-sizes 1 128 4096 --physics faithful fast --steps 100 --repeats 2 \
-      --out "$RES/env.json" 2>&1 | grep -v warp | tee "$RES/env.log" | grep -E "^\| |^#"
-    timeout "${PLAN_S:-80}" python3 -m scripts.plan --algo pets --env ohob_cube --seeds 0 1 2 \
+    # issues 2, 3 and 8: the env rows still missing on the card, then the planners' learning
+    # runs (metrics.jsonl is written per epoch, so a capped run still leaves its curve)
+    timeout "${ENV_S:-150}" python3 benchmarks/env_throughput.py --envs hopper halfcheetah \
+      ohob_cube --batch-sizes 128 --physics faithful fast --steps 50 --repeats 2 \
+      --out "$RES/env128.json" 2>&1 | grep -E "^\| |^#"
+    timeout "${ENV_S:-100}" python3 benchmarks/env_throughput.py --envs hopper halfcheetah \
+      ohob_cube --batch-sizes 1 4096 --physics fast --steps 50 --repeats 2 \
+      --out "$RES/envfast.json" 2>&1 | grep -E "^\| |^#"
+    timeout "${PLAN_S:-100}" python3 -m scripts.plan --algo pets --env ohob_cube --seeds 0 1 2 \
       --epochs 15 --episode-length 500 --out "$RES/pets_ohob" 2>&1 | grep -v warp | tail -4
-    timeout "${PLAN_S:-80}" python3 -m scripts.plan --algo random_shooting --env ohob_cube \
+    timeout "${PLAN_S:-100}" python3 -m scripts.plan --algo random_shooting --env ohob_cube \
       --seeds 0 1 2 --epochs 15 --episode-length 500 --out "$RES/rs_ohob" 2>&1 | grep -v warp \
       | tail -4
-    timeout "${PLAN_S:-80}" python3 -m scripts.plan --algo pets --env halfcheetah --seeds 0 1 2 \
+    timeout "${PLAN_S:-100}" python3 -m scripts.plan --algo pets --env halfcheetah --seeds 0 1 2 \
       --epochs 10 --episode-length 1000 --out "$RES/pets_cheetah" 2>&1 | grep -v warp | tail -4
+    ;;
+  brax)
+    # issue 5: model-free SAC, the project's agent and Brax's, same budget, one command; then
+    # issue 7's per-seed-count profile (one exploration epoch, one timed epoch per count)
+    timeout "${BRAX_S:-300}" python3 benchmarks/sac_vs_brax.py --env hopper --physics fast \
+      --num-timesteps 100000 --num-envs 64 --epochs 4 --eval-episodes 16 \
+      --out "$RES/sac_vs_brax.json" 2>&1 | grep -v warp | tail -12
+    timeout "${PROF_S:-250}" python3 benchmarks/profile_epoch.py --preset hopper --seeds "${SEEDS:-1,8}" \
+      --epochs 1 --set init_exploration_steps=1000 --out "$RES/profile.json" 2>&1 \
+      | grep -v warp | tail -8
     ;;
   xla)
     # env steps/s of Hopper at the 4-seed MBPO training batch under XLA flag variants, each in
     # its own process (XLA reads the flags once); an unknown flag aborts only its own row
+    # (the default; loops and conditionals as CUDA-graph nodes, in the +/- and the list syntax;
+    # command buffers off; smaller graphs; Triton GEMMs)
     for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
-      "--xla_gpu_graph_min_graph_size=1" "--xla_gpu_triton_gemm_any=true"; do
+      "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+      "--xla_gpu_enable_command_buffer=" "--xla_gpu_graph_min_graph_size=1" \
+      "--xla_gpu_triton_gemm_any=true"; do
       echo "# XLA_FLAGS='$flags'"
       XLA_FLAGS="$flags" timeout 70 python3 benchmarks/env_throughput.py --envs hopper \
-        --batch-sizes 4 --physics fast faithful --steps 50 --repeats 2 2>&1 | grep -E "^# hopper"
+        --batch-sizes 4 --physics fast --steps 50 --repeats 2 2>&1 | grep -E "^# hopper|rror"
     done
     ;;
   train_bg)
