@@ -29,6 +29,17 @@ import envs
 _NOT_MJX = {"point_mass"}
 
 
+def with_solver(env, iterations: int, ls_iterations: int):
+    """The env with its Newton solver capped at `iterations` / `ls_iterations` (a probe of
+    cheaper settings than `fast`; fidelity is checked separately against Gymnasium)."""
+    from mujoco import mjx
+
+    env._mj_model.opt.iterations = iterations
+    env._mj_model.opt.ls_iterations = ls_iterations
+    env._mjx_model = mjx.put_model(env._mj_model)
+    return env
+
+
 def measure(env, batch: int, steps: int, repeats: int) -> dict[str, float]:
     """Compiles and times a scan of `steps` batched env steps.
 
@@ -66,19 +77,31 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=default_envs, help="environment names")
     p.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 128, 4096])
-    p.add_argument("--physics", nargs="+", default=["faithful", "fast"])
+    p.add_argument("--physics", nargs="*", default=["faithful", "fast"])
     p.add_argument("--steps", type=int, default=100, help="env steps per timed run")
     p.add_argument("--repeats", type=int, default=3, help="timed runs (the best is kept)")
+    p.add_argument(
+        "--solver",
+        nargs="*",
+        default=[],
+        metavar="ITER:LS",
+        help="extra rows with the solver capped at ITER Newton / LS line-search iterations",
+    )
     p.add_argument("--out", type=str, default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
 
     device = jax.devices()[0]
     print(f"# device: {device.platform} {device.device_kind}; jax {jax.__version__}")
     rows = []
+    variants = list(args.physics) + [f"solver {v}" for v in args.solver]
     for name in args.envs:
-        for physics in args.physics:
+        for physics in variants:
             try:
-                env = envs.make(name, physics=physics)
+                if physics.startswith("solver "):
+                    it, ls = (int(x) for x in physics.split()[1].split(":"))
+                    env = with_solver(envs.make(name), it, ls)
+                else:
+                    env = envs.make(name, physics=physics)
             except Exception as e:  # a missing / broken env must not stop the benchmark
                 print(f"# skipping {name} ({physics}): {type(e).__name__}: {e}")
                 break

@@ -93,6 +93,9 @@ case "$part" in
       XLA_FLAGS="$flags" timeout 70 python3 benchmarks/env_throughput.py --envs hopper \
         --batch-sizes 4 --physics fast --steps 50 --repeats 2 2>&1 | grep -E "^# hopper|rror"
     done
+    # cheaper line searches (same one-step fidelity on CPU, no CPU speed-up; see RESULTS.md)
+    timeout 100 python3 benchmarks/env_throughput.py --envs hopper --batch-sizes 4 --physics \
+      --solver 4:2 4:1 --steps 50 --repeats 2 2>&1 | grep -E "^# hopper|rror"
     ;;
   train_bg)
     # usage: gpu_run.sh train_bg SECONDS mbpo-train-args...: start the run, follow it SECONDS
