@@ -21,10 +21,11 @@ shift || true
 # of a call while the machine stays warm, so one run can span several calls.
 RUN=/tmp/hopper_run
 monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
-  local until=$((SECONDS + $1))
+  local until=$((SECONDS + $1)) last="" line
   while [ $SECONDS -lt $until ] && [ ! -f /tmp/hopper_run.rc ]; do
     sleep 15
-    tail -n 1 /tmp/hopper_train.log
+    line=$(grep -v warp /tmp/hopper_train.log | tail -n 1)
+    [ "$line" != "$last" ] && echo "$line" && last=$line
   done
   cp "$RUN"/metrics.jsonl "$RUN"/config.json /tmp/hopper_train.log "$RES"/ 2>/dev/null
   cp "$RUN"/metrics.jsonl "$OUT"/ 2>/dev/null
