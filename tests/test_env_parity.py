@@ -111,7 +111,8 @@ def test_one_step_matches_gymnasium(case):
     obs_err = np.abs(obs_m - obs_g).max()
     rew_err = np.abs(rew_m - rew_g).max()
     print(
-        f"\n[{case.name}, {case.env.physics}] one step, {N_STATES} states ({(ncon > 0).sum()} in floor contact): "
+        f"\n[{case.name}, {case.env.physics}] one step, {N_STATES} states "
+        f"({(ncon > 0).sum()} in floor contact): "
         f"max |obs err| {obs_err:.2e}, max |reward err| {rew_err:.2e}, "
         f"termination mismatches {(term_m != term_g).sum()}"
     )
