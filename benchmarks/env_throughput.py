@@ -14,8 +14,6 @@ message.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -25,6 +23,7 @@ import jax
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs
+from mbpo_jax.logger import write_results
 
 _NOT_MJX = {"point_mass"}
 
@@ -124,14 +123,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             f"| {r['compile_s']:.1f} |"
         )
     if args.out:
-        meta = {
-            "device": f"{device.platform} {device.device_kind}",
-            "host": platform.node(),
-            "jax": jax.__version__,
-            "date": time.strftime("%Y-%m-%d"),
-            "command": " ".join(sys.argv),
-        }
-        Path(args.out).write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+        write_results(args.out, rows, args)
         print(f"wrote {args.out}")
     return rows
 

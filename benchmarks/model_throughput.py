@@ -14,8 +14,6 @@ minibatch each (the inner step of `fit`), `lax.scan` over K steps. Timings exclu
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
 
 import jax
@@ -23,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
+from mbpo_jax.logger import write_results
 
 
 def _parse_ensemble(spec: str) -> tuple[int, int, int]:
@@ -162,15 +161,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             f"{r['transitions_per_s']:>14.4g} {r['train_steps_per_s']:>14.4g}"
         )
     if args.out:
-        meta = {
-            "device": f"{device.platform} {device.device_kind}",
-            "host": platform.node(),
-            "jax": jax.__version__,
-            "date": time.strftime("%Y-%m-%d"),
-            "args": {k: v for k, v in vars(args).items() if k != "ensembles"},
-        }
-        with open(args.out, "w") as f:
-            json.dump({"meta": meta, "results": rows}, f, indent=2)
+        write_results(args.out, rows, args)
     return rows
 
 

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import argparse
 import ast
-import json
 import time
 
 import jax
 
 import envs
 from mbpo_jax import planners
+from mbpo_jax.logger import write_results
 
 
 def _overrides(name: str, args) -> dict:
@@ -113,8 +113,7 @@ def main(argv=None) -> None:
     for r in rows:
         print(f"{r['planner']:18s} {r['plan_steps_per_s']:10.1f} {r['compile_s']:10.1f}")
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"device": str(jax.devices()[0]), "results": rows}, f, indent=2)
+        write_results(args.out, rows, args)
 
 
 if __name__ == "__main__":

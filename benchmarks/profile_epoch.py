@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from mbpo_jax.config import override, preset
+from mbpo_jax.logger import write_results
 from mbpo_jax.mbpo import MBPO
 from mbpo_jax.rollout import rollout_length
 
@@ -144,8 +145,7 @@ def main() -> None:
         vals += [s["sac"], f["sac"], (r["peak_bytes"] or 0) / 2**30]
         print(f"{r['seeds']:>8} " + " ".join(f"{v:8.2f}" for v in vals))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(rows, f, indent=2)
+        write_results(args.out, rows, args)
 
 
 if __name__ == "__main__":

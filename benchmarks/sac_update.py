@@ -26,18 +26,16 @@ target, entropy-regularised target, learned temperature, Adam, Polyak):
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import statistics
 import time
 from collections.abc import Callable
-from datetime import date
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mbpo_jax.logger import write_results
 from mbpo_jax.sac import SAC, SACConfig
 from mbpo_jax.types import Transition
 
@@ -257,15 +255,7 @@ def main(argv=None):
             f"{r['us_per_seed_update']:11.1f} {rel:>9s}"
         )
     if a.out:
-        meta = {
-            "date": date.today().isoformat(),
-            "device": f"{dev.platform} {getattr(dev, 'device_kind', '')}",
-            "host": platform.node(),
-            "jax": jax.__version__,
-            "args": vars(a),
-        }
-        with open(a.out, "w") as f:
-            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+        write_results(a.out, rows, a)
 
 
 if __name__ == "__main__":

@@ -24,10 +24,8 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import math
 import time
-from datetime import date
 
 import jax
 import numpy as np
@@ -35,6 +33,7 @@ import numpy as np
 import envs
 from mbpo_jax import brax_compat
 from mbpo_jax.agents import SACAgent, SACAgentConfig
+from mbpo_jax.logger import write_results
 from mbpo_jax.sac import SACConfig
 
 
@@ -187,14 +186,7 @@ def main(argv=None):
             f"{r['env_steps_per_s']:12.0f} {r['wall_s']:8.1f}"
         )
     if a.out:
-        meta = {
-            "date": date.today().isoformat(),
-            "device": f"{dev.platform} {getattr(dev, 'device_kind', '')}",
-            "jax": jax.__version__,
-            "args": vars(a),
-        }
-        with open(a.out, "w") as f:
-            json.dump({"meta": meta, "results": results}, f, indent=2)
+        write_results(a.out, results, a)
 
 
 if __name__ == "__main__":

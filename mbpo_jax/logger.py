@@ -1,10 +1,14 @@
-"""Run outputs: `metrics.jsonl` (one JSON object per epoch) and a console progress bar."""
+"""Run outputs: `metrics.jsonl` (one JSON object per epoch) and benchmark result files."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
+import platform
+import sys
+import time
 from typing import Any
 
 import numpy as np
@@ -54,3 +58,39 @@ class JsonlWriter:
 def read_jsonl(path: str) -> list[dict[str, Any]]:
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def run_metadata(args: argparse.Namespace | None = None) -> dict[str, Any]:
+    """Where and how a benchmark ran: date, device, host, jax version, command line, arguments."""
+    import jax  # late: reading metrics files must not need a backend
+
+    device = jax.devices()[0]
+    meta = {
+        "date": time.strftime("%Y-%m-%d"),
+        "device": f"{device.platform} {getattr(device, 'device_kind', '')}",
+        "host": platform.node(),
+        "jax": jax.__version__,
+        "command": " ".join(sys.argv),
+    }
+    if args is not None:
+        meta["args"] = vars(args)
+    return meta
+
+
+def write_results(path: str, rows: Any, args: argparse.Namespace | None = None) -> None:
+    """Writes a benchmark's rows as `{"meta": run_metadata(args), "rows": rows}` JSON."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    payload = {"meta": run_metadata(args), "rows": to_jsonable_tree(rows)}
+    with open(path, "w") as f:
+        json.dump(payload, f, indent=2, default=str)
+
+
+def to_jsonable_tree(x: Any) -> Any:
+    """Like `to_jsonable`, through lists and dicts of mixed values (strings stay strings)."""
+    if isinstance(x, dict):
+        return {k: to_jsonable_tree(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable_tree(v) for v in x]
+    if isinstance(x, (str, bool, int)) or x is None:
+        return x
+    return to_jsonable(x)
