@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from mbpo_jax.config import override, preset
-from mbpo_jax.logger import write_results
+from mbpo_jax.logger import peak_memory_gib, write_results
 from mbpo_jax.mbpo import MBPO
 from mbpo_jax.rollout import rollout_length
 
@@ -122,7 +122,6 @@ def main() -> None:
             "sac": floor["sac"],
             "rollout": floor["rollout"] * cfg.fits_per_epoch,
         }
-        mem = jax.devices()[0].memory_stats() or {}
         row = {
             "preset": args.preset,
             "seeds": num_seeds,
@@ -132,7 +131,7 @@ def main() -> None:
             "epoch_s_all": epoch_s,
             "split_s": split,
             "floor_s": floor_epoch,
-            "peak_bytes": mem.get("peak_bytes_in_use"),
+            "peak_gib": peak_memory_gib(),
         }
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -142,7 +141,7 @@ def main() -> None:
     for r in rows:
         s, f = r["split_s"], r["floor_s"]
         vals = [r["epoch_s"], s["env"], f["env"], s["model_fit"], s["rollout"], f["rollout"]]
-        vals += [s["sac"], f["sac"], (r["peak_bytes"] or 0) / 2**30]
+        vals += [s["sac"], f["sac"], r["peak_gib"] or 0.0]
         print(f"{r['seeds']:>8} " + " ".join(f"{v:8.2f}" for v in vals))
     if args.out:
         write_results(args.out, rows, args)

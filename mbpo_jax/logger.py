@@ -15,9 +15,14 @@ import numpy as np
 
 
 def to_jsonable(x: Any) -> Any:
-    """Arrays to (nested) lists of floats; NaN/inf to None, which JSON can represent."""
+    """Arrays to (nested) lists of floats; NaN/inf to None, which JSON can represent. Walks
+    dicts, lists and tuples of mixed values; strings, ints, bools and None stay as they are."""
     if isinstance(x, dict):
         return {k: to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if isinstance(x, (str, bool, int)) or x is None:
+        return x
     arr = np.asarray(x)
     if arr.dtype.kind in "fc":
         arr = arr.astype(np.float64)
@@ -80,17 +85,15 @@ def run_metadata(args: argparse.Namespace | None = None) -> dict[str, Any]:
 def write_results(path: str, rows: Any, args: argparse.Namespace | None = None) -> None:
     """Writes a benchmark's rows as `{"meta": run_metadata(args), "rows": rows}` JSON."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    payload = {"meta": run_metadata(args), "rows": to_jsonable_tree(rows)}
+    payload = {"meta": run_metadata(args), "rows": to_jsonable(rows)}
     with open(path, "w") as f:
         json.dump(payload, f, indent=2, default=str)
 
 
-def to_jsonable_tree(x: Any) -> Any:
-    """Like `to_jsonable`, through lists and dicts of mixed values (strings stay strings)."""
-    if isinstance(x, dict):
-        return {k: to_jsonable_tree(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [to_jsonable_tree(v) for v in x]
-    if isinstance(x, (str, bool, int)) or x is None:
-        return x
-    return to_jsonable(x)
+def peak_memory_gib() -> float | None:
+    """The device allocator's peak so far (GiB), where the backend reports it (GPU, not CPU)."""
+    import jax
+
+    stats = jax.local_devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    return None if peak is None else peak / 2**30

@@ -106,7 +106,7 @@ def _resolve_config(args):
 
 def run(args) -> int:
     from mbpo_jax import checkpoint, replay
-    from mbpo_jax.logger import JsonlWriter
+    from mbpo_jax.logger import JsonlWriter, peak_memory_gib
     from mbpo_jax.mbpo import MBPO, commit
 
     config, saved, seeds, out = _resolve_config(args)
@@ -176,7 +176,7 @@ def run(args) -> int:
                 split = algo.epoch_time_split(algo.profile_components(state))
             if split is not None:
                 record.update({f"time/split/{k}": v for k, v in split.items()})
-            peak = _peak_memory_gib()
+            peak = peak_memory_gib()
             if peak is not None:
                 record["memory/peak_gib"] = peak
             writer.write(record)
@@ -190,13 +190,6 @@ def run(args) -> int:
     total = time.perf_counter() - t0
     print(f"mbpo-train: done in {total:.1f}s; outputs in {out}")
     return 0
-
-
-def _peak_memory_gib() -> float | None:
-    """The device allocator's peak so far (GiB), where the backend reports it (GPU, not CPU)."""
-    stats = jax.local_devices()[0].memory_stats() or {}
-    peak = stats.get("peak_bytes_in_use")
-    return None if peak is None else peak / 2**30
 
 
 class _Progress:
