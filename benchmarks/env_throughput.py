@@ -28,17 +28,6 @@ from mbpo_jax.logger import write_results
 _NOT_MJX = {"point_mass"}
 
 
-def with_solver(env, iterations: int, ls_iterations: int):
-    """The env with its Newton solver capped at `iterations` / `ls_iterations` (a probe of
-    cheaper settings than `fast`; fidelity is checked separately against Gymnasium)."""
-    from mujoco import mjx
-
-    env._mj_model.opt.iterations = iterations
-    env._mj_model.opt.ls_iterations = ls_iterations
-    env._mjx_model = mjx.put_model(env._mj_model)
-    return env
-
-
 def measure(env, batch: int, steps: int, repeats: int) -> dict[str, float]:
     """Compiles and times a scan of `steps` batched env steps.
 
@@ -98,7 +87,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             try:
                 if physics.startswith("solver "):
                     it, ls = (int(x) for x in physics.split()[1].split(":"))
-                    env = with_solver(envs.make(name), it, ls)
+                    env = envs.make(name).set_solver(it, ls)
                 else:
                     env = envs.make(name, physics=physics)
             except Exception as e:  # a missing / broken env must not stop the benchmark

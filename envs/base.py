@@ -79,6 +79,20 @@ class MjxEnv(Env):
         self.physics = physics
 
     # --- Brax Env interface -------------------------------------------------------------
+    def set_solver(self, iterations: int, ls_iterations: int) -> MjxEnv:
+        """Caps the Newton solver at `iterations` / `ls_iterations` (in place; returns self).
+
+        For probing settings cheaper than `fast`; their fidelity is not checked here (compare
+        against Gymnasium as tests/test_env_parity.py does). `physics` becomes "solver I:L".
+        """
+        if iterations < 1 or ls_iterations < 1:
+            raise ValueError(f"solver caps must be >= 1, got {iterations}:{ls_iterations}")
+        self._mj_model.opt.iterations = int(iterations)
+        self._mj_model.opt.ls_iterations = int(ls_iterations)
+        self._mjx_model = mjx.put_model(self._mj_model)
+        self.physics = f"solver {iterations}:{ls_iterations}"
+        return self
+
     @property
     def observation_size(self) -> int:
         obs = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs

@@ -147,3 +147,11 @@ def test_reward_and_termination_fns_on_real_transitions(env, rollout):
         f"max {err.max():.3f}; reward scale mean |r| {np.abs(traj['reward']).mean():.3f}"
     )
     assert err.mean() < 0.25
+
+
+def test_set_solver_caps_the_mjx_model_and_rejects_zero():
+    env = envs.make("hopper").set_solver(2, 3)
+    assert (int(env.mjx_model.opt.iterations), int(env.mjx_model.opt.ls_iterations)) == (2, 3)
+    assert env.physics == "solver 2:3"
+    with pytest.raises(ValueError, match="solver caps must be >= 1"):
+        env.set_solver(0, 3)
