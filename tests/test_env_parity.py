@@ -1,7 +1,6 @@
 """Parity of the MJX environments with Gymnasium's own Hopper-v5 and HalfCheetah-v5.
 
-Both sides start from the same (qpos, qvel), set through Gymnasium's `set_state` (which runs
-`mj_forward`, like `MjxEnv._init_data`), and take the same actions.
+Both sides start from the same (qpos, qvel) and take the same actions (`envs.parity`).
 
 Tolerances. MJX runs in float32 (relative precision 1.2e-7) against MuJoCo's float64. The
 observations are O(1)-O(10) (velocities up to ~20 in contact) and the Newton solver stops on a
@@ -9,7 +8,8 @@ float32 cost improvement, so one step carries errors of order 1e-6 to 1e-5, a re
 the largest entries in the worst case (largest seen on this CPU: 2.0e-6 Hopper, 6.1e-5
 HalfCheetah, printed by the test). `ONE_STEP_ATOL = 2e-4` leaves a 3x margin over the worst
 case while still catching any modelling difference (a wrong frame skip, integrator, solver
-option or observation term moves the state by >= 1e-2; the `fast` solver settings by ~0.3).
+option or observation term moves the state by >= 1e-2: Euler instead of Hopper's RK4 by ~0.3,
+two Newton iterations instead of four by ~2e-2; `fast` stays at the faithful error).
 Rewards are differences of positions over dt (0.008 s / 0.05 s), which amplifies the position
 error by 1/dt; they get the same absolute tolerance (errors seen ~1e-6).
 
@@ -23,13 +23,10 @@ exceeds the tolerance.
 
 from __future__ import annotations
 
-import gymnasium as gym
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs
+from envs.parity import GymnasiumPair
 
 ONE_STEP_ATOL = 2e-4
 TRAJ_ATOL = 1e-3
@@ -37,69 +34,17 @@ HORIZON = {"hopper": 50, "halfcheetah": 3}
 N_STATES = 24
 N_TRAJ = 12
 T_TRAJ = 60
-GYM_ID = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5"}
-
-
-class _Case:
-    """An MJX env, its jitted batched functions and the matching Gymnasium env (compiled once)."""
-
-    def __init__(self, name: str, physics: str = "faithful"):
-        self.name = name
-        self.env = envs.make(name, physics=physics)
-        self.reset_to = jax.jit(jax.vmap(self.env.reset_to))
-        self.step = jax.jit(jax.vmap(self.env.step))
-        self.gym = gym.make(GYM_ID[name]).unwrapped
-        self.gym.reset(seed=0)
-
-    def random_states(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """States around the initial pose, low enough that most touch the floor."""
-        m = self.gym.model
-        if self.name == "hopper":
-            qpos = self.gym.init_qpos + rng.uniform(-0.1, 0.1, (n, m.nq))
-            qpos[:, 1] = rng.uniform(0.9, 1.3, n)  # torso height: foot in / above the floor
-            qvel = rng.uniform(-1.0, 1.0, (n, m.nv))
-        else:
-            qpos = self.gym.init_qpos + rng.uniform(-0.3, 0.3, (n, m.nq))
-            qpos[:, 1] = rng.uniform(-0.2, 0.1, n)  # rootz offset: legs pressed into the floor
-            qvel = rng.normal(0.0, 1.0, (n, m.nv))
-        return qpos, qvel
-
-    def gym_rollout(self, qpos, qvel, actions):
-        """Gymnasium trajectories. actions [T, n, A] -> obs [T, n, O], reward, terminated, ncon."""
-        t, n = actions.shape[:2]
-        obs = np.zeros((t, n, self.env.observation_size))
-        rew = np.zeros((t, n))
-        term = np.zeros((t, n), dtype=bool)
-        ncon = np.zeros(n, dtype=int)
-        for i in range(n):
-            self.gym.set_state(qpos[i], qvel[i])
-            # MJX starts from a zero warm start; so does this (the solver converges regardless)
-            self.gym.data.qacc_warmstart[:] = 0.0
-            ncon[i] = self.gym.data.ncon
-            for k in range(t):
-                obs[k, i], rew[k, i], term[k, i], _, _ = self.gym.step(actions[k, i])
-        return obs, rew, term, ncon
-
-    def mjx_rollout(self, qpos, qvel, actions):
-        state = self.reset_to(jnp.asarray(qpos), jnp.asarray(qvel))
-        obs, rew, term = [], [], []
-        for a in actions:
-            state = self.step(state, jnp.asarray(a, dtype=jnp.float32))
-            obs.append(np.asarray(state.obs))
-            rew.append(np.asarray(state.reward))
-            term.append(np.asarray(state.done) > 0)
-        return np.stack(obs), np.stack(rew), np.stack(term)
 
 
 @pytest.fixture(scope="module", params=["hopper", "halfcheetah"])
 def case(request):
-    return _Case(request.param)
+    return GymnasiumPair(request.param)
 
 
 @pytest.mark.parametrize("name", ["hopper", "halfcheetah"])
 def test_fast_physics_one_step_matches_gymnasium(name):
     # `physics="fast"` (the training presets' setting) must keep the one-step fidelity
-    test_one_step_matches_gymnasium(_Case(name, physics="fast"))
+    test_one_step_matches_gymnasium(GymnasiumPair(name, physics="fast"))
 
 
 def test_one_step_matches_gymnasium(case):
@@ -124,11 +69,7 @@ def test_one_step_matches_gymnasium(case):
 
 def test_trajectory_stays_close(case):
     rng = np.random.default_rng(2)
-    qpos, qvel = case.random_states(rng, N_TRAJ)
-    if case.name == "hopper":
-        # start healthy (near the reset pose) so the trajectory is a real hopping episode
-        qpos[:, 1] = case.gym.init_qpos[1] + rng.uniform(-0.02, 0.0, N_TRAJ)
-        qpos[:, 2] = rng.uniform(-0.05, 0.05, N_TRAJ)
+    qpos, qvel = case.trajectory_states(rng, N_TRAJ)
     actions = rng.uniform(-1.0, 1.0, (T_TRAJ, N_TRAJ, case.env.action_size))
     obs_g, _, term_g, _ = case.gym_rollout(qpos, qvel, actions)
     obs_m, _, term_m = case.mjx_rollout(qpos, qvel, actions)
