@@ -97,6 +97,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 r = measure(env, batch, args.steps, args.repeats)
                 row = {"env": name, "physics": physics, "batch": batch, "steps": args.steps, **r}
                 rows.append(row)
+                if args.out:  # after every row, so a run stopped by a time cap keeps its rows
+                    write_results(args.out, rows, args)
                 print(
                     f"# {name:18s} {physics:8s} batch {batch:5d}: {r['steps_per_s']:12.0f} "
                     f"steps/s (compile {r['compile_s']:.1f} s)",
@@ -112,7 +114,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
             f"| {r['compile_s']:.1f} |"
         )
     if args.out:
-        write_results(args.out, rows, args)
         print(f"wrote {args.out}")
     return rows
 

@@ -163,30 +163,37 @@ def main(argv=None):
     opts = {} if a.physics is None else {"physics": a.physics}
     env = envs.make(a.env, **opts)
 
-    results = {}
-    if a.only in (None, "project"):
-        results["project"] = run_project(a, env)
-    if a.only in (None, "brax"):
-        results["brax"] = run_brax(a, env)
-
     dev = jax.devices()[0]
     print(
-        f"\nSAC on {a.env}: {a.num_timesteps} env steps, {a.num_envs} envs, "
+        f"SAC on {a.env}: {a.num_timesteps} env steps, {a.num_envs} envs, "
         f"{a.updates_per_step} updates/step, batch {a.batch}, hidden {a.hidden}; "
         f"{dev.platform} {getattr(dev, 'device_kind', '')}"
     )
-    print(
+    header = (
         f"{'agent':8s} {'final eval':>11s} {'best eval':>10s} {'updates/s':>10s} "
         f"{'env steps/s':>12s} {'wall s':>8s}"
     )
+    results = {}
+    for name, run in (("project", run_project), ("brax", run_brax)):
+        if a.only not in (None, name):
+            continue
+        results[name] = run(a, env)
+        # each agent's line and the JSON as soon as it finishes, so a time cap that stops the
+        # second agent keeps the first one's figures
+        print(header + "\n" + _summary(name, results[name]), flush=True)
+        if a.out:
+            write_results(a.out, results, a)
+    print("\n" + header)
     for name, r in results.items():
-        rets = [c[1] for c in r["curve"]] or [float("nan")]
-        print(
-            f"{name:8s} {rets[-1]:11.2f} {max(rets):10.2f} {r['grad_updates_per_s']:10.0f} "
-            f"{r['env_steps_per_s']:12.0f} {r['wall_s']:8.1f}"
-        )
-    if a.out:
-        write_results(a.out, results, a)
+        print(_summary(name, r))
+
+
+def _summary(name: str, r: dict) -> str:
+    rets = [c[1] for c in r["curve"]] or [float("nan")]
+    return (
+        f"{name:8s} {rets[-1]:11.2f} {max(rets):10.2f} {r['grad_updates_per_s']:10.0f} "
+        f"{r['env_steps_per_s']:12.0f} {r['wall_s']:8.1f}"
+    )
 
 
 if __name__ == "__main__":

@@ -234,9 +234,12 @@ def _replace(obj: Any, name: str, value: str) -> Any:
 # --- presets ---------------------------------------------------------------------------------
 def _hopper() -> MBPOConfig:
     # MBPO Hopper: 7 members / 5 elites of 4x200, 100k rollouts every 250 steps, real ratio
-    # 0.05, G = 20, schedule [20, 150, 1, 15], target entropy -1.
+    # 0.05, G = 20, schedule [20, 150, 1, 15], target entropy -1. Physics "fast": the same
+    # one-step error against Gymnasium as "faithful" (tests/test_envs.py) at 3.2x the env
+    # steps/s on an H100 (benchmarks/RESULTS.md).
     return MBPOConfig(
         env="hopper",
+        physics="fast",
         rollout_schedule=(20, 150, 1, 15),
         num_sac_updates=20,
         sac=SACConfig(target_entropy=-1.0),
@@ -306,6 +309,7 @@ PRESETS = {
     "ohob_cube": lambda: dataclasses.replace(
         _hopper(),
         env="ohob_cube",
+        physics="faithful",  # "fast" is not validated on the ball's rolling contact
         episode_length=500,  # OHOBCube.episode_length: 10 s at 50 Hz
         rollout_schedule=(1, 20, 1, 5),
         total_steps=20_000,

@@ -140,7 +140,8 @@ def run(args) -> int:
         checkpoint.write_config(out, record)
     jax.block_until_ready(state)
     print(
-        f"mbpo-train: {config.env}, {len(seeds)} seed(s), {num_epochs} epochs of "
+        f"mbpo-train: {config.env} ({config.physics} physics), {len(seeds)} seed(s), "
+        f"{num_epochs} epochs of "
         f"{config.steps_per_epoch} steps on {jax.devices()[0]}; "
         f"init {time.perf_counter() - t0:.1f}s"
     )

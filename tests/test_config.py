@@ -25,6 +25,22 @@ def test_hopper_preset_is_mbpo_defaults():
     assert cfg.sac_real_batch == 13
 
 
+@pytest.mark.parametrize(
+    "name, physics",
+    [
+        ("hopper", "fast"),
+        ("halfcheetah", "fast"),
+        ("halfcheetah_flip", "fast"),
+        ("ohob_cube", "faithful"),
+        ("hopper-cpu-quick", "fast"),
+    ],
+)
+def test_preset_physics(name, physics):
+    # The paper presets train on "fast" physics (same one-step fidelity, see test_envs); a
+    # preset silently left on "faithful" costs 3x the GPU epoch time.
+    assert preset(name).physics == physics
+
+
 def test_unknown_preset_lists_valid():
     with pytest.raises(ValueError, match=r"valid: .*hopper"):
         preset("hoper")

@@ -1,0 +1,93 @@
+"""benchmarks/: the scripts the GPU calls run keep what they measured when a time cap stops them.
+
+A device call is capped (10 minutes, and `timeout` per part in gpu_run.sh), so each benchmark
+must write its JSON as rows arrive, not only at the end.
+"""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_env_throughput_writes_each_row_as_it_arrives(tmp_path, monkeypatch):
+    bench = _load("env_throughput")
+    out = tmp_path / "env.json"
+    seen = []
+    measure = bench.measure
+
+    def spy(env, batch, steps, repeats):
+        # the JSON on disk before this row is measured holds every earlier row
+        seen.append(len(json.loads(out.read_text())["rows"]) if out.exists() else 0)
+        return measure(env, batch, steps, repeats)
+
+    monkeypatch.setattr(bench, "measure", spy)
+    rows = bench.main(
+        [
+            "--envs",
+            "ohob_cube",
+            "--physics",
+            "fast",
+            "--batch-sizes",
+            "1",
+            "2",
+            "--steps",
+            "2",
+            "--repeats",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
+    assert seen == [0, 1]
+    saved = json.loads(out.read_text())["rows"]
+    assert [r["batch"] for r in saved] == [1, 2] == [r["batch"] for r in rows]
+    assert all(r["steps_per_s"] > 0 and r["env"] == "ohob_cube" for r in saved)
+
+
+def test_sac_vs_brax_writes_the_first_agent_before_the_second_runs(tmp_path, monkeypatch):
+    bench = _load("sac_vs_brax")
+    out = tmp_path / "svb.json"
+
+    def brax_stopped_by_a_cap(a, env):
+        assert list(json.loads(out.read_text())["rows"]) == ["project"]
+        raise TimeoutError("cap")
+
+    monkeypatch.setattr(bench, "run_brax", brax_stopped_by_a_cap)
+    args = [
+        "--env",
+        "point_mass",
+        "--num-timesteps",
+        "400",
+        "--num-envs",
+        "4",
+        "--epochs",
+        "1",
+        "--prefill",
+        "100",
+        "--updates-per-step",
+        "1",
+        "--episode-length",
+        "20",
+        "--eval-episodes",
+        "2",
+        "--hidden",
+        "8",
+        "8",
+        "--out",
+        str(out),
+    ]
+    with pytest.raises(TimeoutError):
+        bench.main(args)
+    project = json.loads(out.read_text())["rows"]["project"]
+    assert project["grad_updates_per_s"] > 0 and len(project["curve"]) == 2
