@@ -9,12 +9,22 @@ env steps (random actions) is compiled (the compile time is reported apart) and 
 By default every registered environment except the toy point mass is measured, so new MJX
 environments get a row automatically; one that fails to import or build is skipped with a
 message.
+
+On the CPU, batches above 2048 run in a child process with
+`--xla_cpu_enable_concurrency_optimized_scheduler=false`: without it jaxlib 0.10.2's CPU runtime
+never completes the Hopper and HalfCheetah steps at batch 4096 (every thread idle, the result never
+signalled; benchmarks/RESULTS.md), while the same flag slows the small batches (Hopper at batch
+4: 1,337 -> 872 steps/s), so it is not set for them. Each row records the XLA_FLAGS it ran under.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -26,6 +36,9 @@ import envs
 from mbpo_jax.logger import write_results
 
 _NOT_MJX = {"point_mass"}
+# the CPU hang workaround (module docstring): the flag, and the largest batch that runs without it
+CPU_LARGE_BATCH_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+CPU_LARGE_BATCH = 2048
 
 
 def measure(env, batch: int, steps: int, repeats: int) -> dict[str, float]:
@@ -77,6 +90,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     )
     p.add_argument("--out", type=str, default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
+    large = [b for b in args.batch_sizes if b > CPU_LARGE_BATCH]
+    child = None
+    if large and jax.default_backend() == "cpu" and _FLAG_NAME not in _xla_flags():
+        args.batch_sizes = [b for b in args.batch_sizes if b <= CPU_LARGE_BATCH]
+        child = large
 
     device = jax.devices()[0]
     print(f"# device: {device.platform} {device.device_kind}; jax {jax.__version__}")
@@ -96,6 +114,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for batch in args.batch_sizes:
                 r = measure(env, batch, args.steps, args.repeats)
                 row = {"env": name, "physics": physics, "batch": batch, "steps": args.steps, **r}
+                row["xla_flags"] = _xla_flags()
                 rows.append(row)
                 if args.out:  # after every row, so a run stopped by a time cap keeps its rows
                     write_results(args.out, rows, args)
@@ -104,6 +123,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     f"steps/s (compile {r['compile_s']:.1f} s)",
                     flush=True,
                 )
+
+    if child:
+        rows += _run_with_flag(args, child)
+        if args.out:
+            write_results(args.out, rows, args)
 
     print()
     print("| env | physics | batch | env steps/s | compile (s) |")
@@ -116,6 +140,51 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.out:
         print(f"wrote {args.out}")
     return rows
+
+
+_FLAG_NAME = CPU_LARGE_BATCH_FLAG.split("=")[0]
+
+
+def _xla_flags() -> str:
+    return os.environ.get("XLA_FLAGS", "")
+
+
+def _run_with_flag(args: argparse.Namespace, batch_sizes: list[int]) -> list[dict]:
+    """The rows of `batch_sizes`, measured by this script in a child with the hang workaround."""
+    print(f"# batches {batch_sizes}: in a child process with {CPU_LARGE_BATCH_FLAG}", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "rows.json")
+        cmd = [
+            sys.executable,
+            os.path.abspath(__file__),
+            "--envs",
+            *args.envs,
+            "--physics",
+            *args.physics,
+            "--solver",
+            *args.solver,
+            "--steps",
+            str(args.steps),
+            "--repeats",
+            str(args.repeats),
+            "--batch-sizes",
+            *map(str, batch_sizes),
+            "--out",
+            out,
+        ]
+        env = dict(os.environ, XLA_FLAGS=f"{_xla_flags()} {CPU_LARGE_BATCH_FLAG}".strip())
+        proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True)
+        # its per-row lines, not its table (the parent prints one table for all rows)
+        print(
+            "".join(line for line in proc.stdout.splitlines(True) if line.startswith("# ")),
+            end="",
+            flush=True,
+        )
+        if not os.path.exists(out):
+            print(f"# child for batches {batch_sizes} wrote no rows (exit {proc.returncode})")
+            return []
+        with open(out) as f:
+            return json.load(f)["rows"]
 
 
 if __name__ == "__main__":

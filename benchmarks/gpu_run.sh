@@ -21,7 +21,7 @@ rm -rf "$RES" && mkdir -p "$OUT" "$RES"
 trap 'tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null' EXIT
 nvidia-smi 2>/dev/null --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$RES/gpu.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" 2>&1 | grep -v warp
-part=${1:?usage: gpu_run.sh bench|brax|xla|train_bg SECONDS ARGS|monitor SECONDS|"COMMAND"}
+part=${1:?usage: gpu_run.sh PART... (sac plan profile xla) | train_bg SECONDS ARGS | monitor SECONDS | "COMMAND"}
 shift || true
 # The background Hopper run (train_bg/monitor): a process in its own session survives the end
 # of a call while the machine stays warm, so one run can span several calls.
@@ -38,39 +38,40 @@ monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
   [ -f /tmp/hopper_run.rc ] && echo "run finished, rc $(cat /tmp/hopper_run.rc)"
   grep -E "done in|Error|error" /tmp/hopper_train.log | tail -5
 }
-case "$part" in
-  bench)
-    # issues 2, 3 and 8: the env rows still missing on the card, then the planners' learning
-    # runs (metrics.jsonl is written per epoch, so a capped run still leaves its curve)
-    timeout "${ENV_S:-150}" python3 benchmarks/env_throughput.py --envs hopper halfcheetah \
-      ohob_cube --batch-sizes 128 --physics faithful fast --steps 50 --repeats 2 \
-      --out "$RES/env128.json" 2>&1 | grep -E "^\| |^#"
-    timeout "${ENV_S:-100}" python3 benchmarks/env_throughput.py --envs hopper halfcheetah \
-      ohob_cube --batch-sizes 1 4096 --physics fast --steps 50 --repeats 2 \
-      --out "$RES/envfast.json" 2>&1 | grep -E "^\| |^#"
-    timeout "${PLAN_S:-100}" python3 -m scripts.plan --algo pets --env ohob_cube --seeds 0 1 2 \
-      --epochs 15 --episode-length 500 --out "$RES/pets_ohob" 2>&1 | grep -v warp | tail -4
-    timeout "${PLAN_S:-100}" python3 -m scripts.plan --algo random_shooting --env ohob_cube \
-      --seeds 0 1 2 --epochs 15 --episode-length 500 --out "$RES/rs_ohob" 2>&1 | grep -v warp \
-      | tail -4
-    timeout "${PLAN_S:-100}" python3 -m scripts.plan --algo pets --env halfcheetah --seeds 0 1 2 \
-      --epochs 10 --episode-length 1000 --out "$RES/pets_cheetah" 2>&1 | grep -v warp | tail -4
+run_part() {
+  case "$1" in
+  sac)
+    # issue 5: model-free SAC, the project's agent and Brax's, same budget and card, each side
+    # in its own capped process (Brax's compile alone is minutes)
+    for side in project brax; do
+      timeout "${SAC_S:-240}" python3 benchmarks/sac_vs_brax.py --env hopper --physics fast \
+        --num-timesteps 100000 --num-envs 64 --epochs 4 --eval-episodes 16 --only "$side" \
+        --out "$RES/sac_vs_brax_$side.json" 2>&1 | grep -v warp | tail -4
+    done
     ;;
-  brax)
-    # issue 5: model-free SAC, the project's agent and Brax's, same budget, one command; then
-    # issue 7's per-seed-count profile (one exploration epoch, one timed epoch per count)
-    timeout "${BRAX_S:-300}" python3 benchmarks/sac_vs_brax.py --env hopper --physics fast \
-      --num-timesteps 100000 --num-envs 64 --epochs 4 --eval-episodes 16 \
-      --out "$RES/sac_vs_brax.json" 2>&1 | grep -v warp | tail -12
-    timeout "${PROF_S:-250}" python3 benchmarks/profile_epoch.py --preset hopper --seeds "${SEEDS:-1,8}" \
-      --epochs 1 --set init_exploration_steps=1000 --out "$RES/profile.json" 2>&1 \
-      | grep -v warp | tail -8
+  plan)
+    # issue 8: PETS and random shooting on the OHOB cube, PETS on HalfCheetah (metrics.jsonl
+    # is written per epoch, so a capped run still leaves its curve). OHOB episodes end on
+    # capture, which random shooting reached within 200 steps in the earlier runs.
+    timeout "${PLAN_S:-180}" python3 -m scripts.plan --algo pets --env ohob_cube --seeds 0 1 2 \
+      --epochs 10 --episode-length 200 --out "$RES/pets_ohob" 2>&1 | grep -v warp | tail -3
+    timeout "${PLAN_S:-180}" python3 -m scripts.plan --algo random_shooting --env ohob_cube \
+      --seeds 0 1 2 --epochs 10 --episode-length 200 --out "$RES/rs_ohob" 2>&1 \
+      | grep -v warp | tail -3
+    timeout "${PLAN_S:-180}" python3 -m scripts.plan --algo pets --env halfcheetah --seeds 0 \
+      --epochs 6 --episode-length 1000 --out "$RES/pets_cheetah" 2>&1 | grep -v warp | tail -3
+    ;;
+  profile)
+    # issue 7: the per-seed-count profile (one exploration epoch, one timed epoch per count)
+    timeout "${PROF_S:-250}" python3 benchmarks/profile_epoch.py --preset hopper \
+      --seeds "${SEEDS:-1,8}" --epochs 1 --set init_exploration_steps=1000 \
+      --out "$RES/profile.json" 2>&1 | grep -v warp | tail -8
     ;;
   xla)
-    # env steps/s of Hopper at the 4-seed MBPO training batch under XLA flag variants, each in
-    # its own process (XLA reads the flags once); an unknown flag aborts only its own row
-    # (the default; loops and conditionals as CUDA-graph nodes, in the +/- and the list syntax;
-    # command buffers off; smaller graphs; Triton GEMMs)
+    # issue 7: env steps/s of Hopper at the 4-seed MBPO training batch under XLA flag variants,
+    # each in its own process (XLA reads the flags once); an unknown flag aborts only its own
+    # row (the default; loops and conditionals as CUDA-graph nodes, in the +/- and the list
+    # syntax; command buffers off; smaller graphs; Triton GEMMs)
     for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
       "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
       "--xla_gpu_enable_command_buffer=" "--xla_gpu_graph_min_graph_size=1" \
@@ -83,12 +84,32 @@ case "$part" in
     timeout 100 python3 benchmarks/env_throughput.py --envs hopper --batch-sizes 4 --physics \
       --solver 4:2 4:1 --steps 50 --repeats 2 2>&1 | grep -E "^# hopper|rror"
     ;;
+  *) return 1 ;;
+  esac
+}
+case "$part" in
+  sac | plan | profile | xla)
+    # one or more named parts in a row: gpu_run.sh sac plan
+    for p in "$part" "$@"; do
+      echo "## part $p"
+      run_part "$p" || echo "gpu_run.sh: unknown part $p"
+    done
+    ;;
   train_bg)
     # usage: gpu_run.sh train_bg SECONDS mbpo-train-args...: start the run, follow it SECONDS
     secs=$1; shift
     rm -rf "$RUN" /tmp/hopper_run.rc
     setsid nohup bash -c "python3 -m scripts.train --no-progress --out $RUN $* \
       > /tmp/hopper_train.log 2>&1; echo \$? > /tmp/hopper_run.rc" > /dev/null 2>&1 &
+    # EXPECT_PHYSICS=fast: stop at once if the run's first line names other physics (a preset
+    # once said "fast" in its docs and trained "faithful", which cost a whole call)
+    if [ -n "${EXPECT_PHYSICS:-}" ]; then
+      for _ in $(seq 60); do grep -q "^mbpo-train: " /tmp/hopper_train.log 2>/dev/null && break; sleep 2; done
+      grep "^mbpo-train: " /tmp/hopper_train.log
+      if ! grep -q "($EXPECT_PHYSICS physics)" /tmp/hopper_train.log; then
+        pkill -f "m scripts[.]train"; echo "gpu_run.sh: not $EXPECT_PHYSICS physics; stopped"; exit 3
+      fi
+    fi
     monitor "$secs"
     ;;
   monitor)

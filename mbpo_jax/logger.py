@@ -76,6 +76,7 @@ def run_metadata(args: argparse.Namespace | None = None) -> dict[str, Any]:
         "host": platform.node(),
         "jax": jax.__version__,
         "command": " ".join(sys.argv),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
     if args is not None:
         meta["args"] = vars(args)

@@ -91,3 +91,21 @@ def test_sac_vs_brax_writes_the_first_agent_before_the_second_runs(tmp_path, mon
         bench.main(args)
     project = json.loads(out.read_text())["rows"]["project"]
     assert project["grad_updates_per_s"] > 0 and len(project["curve"]) == 2
+
+
+def test_env_throughput_runs_large_cpu_batches_in_a_child_with_the_hang_workaround(
+    tmp_path, monkeypatch
+):
+    # jaxlib 0.10.2's CPU runtime never completes Hopper/HalfCheetah at batch 4096 without the
+    # flag, and the flag slows small batches: so only the large rows run under it, in a child
+    bench = _load("env_throughput")
+    monkeypatch.setattr(bench, "CPU_LARGE_BATCH", 1)  # batch 2 counts as large here
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    out = tmp_path / "env.json"
+    args = ["--envs", "ohob_cube", "--physics", "fast", "--batch-sizes", "1", "2"]
+    rows = bench.main([*args, "--steps", "2", "--repeats", "1", "--out", str(out)])
+    assert [r["batch"] for r in rows] == [1, 2]
+    assert bench.CPU_LARGE_BATCH_FLAG not in rows[0]["xla_flags"]
+    assert bench.CPU_LARGE_BATCH_FLAG in rows[1]["xla_flags"]
+    assert rows[1]["steps_per_s"] > 0
+    assert json.loads(out.read_text())["rows"] == rows
