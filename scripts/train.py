@@ -104,6 +104,24 @@ def _resolve_config(args):
     return config.validate(), saved, seeds, out
 
 
+def _warn_cpu_large_batch(config, num_seeds: int) -> None:
+    # jaxlib 0.10.2's CPU runtime can hang on MJX steps above batch 2048 (DEVELOPING.md); the
+    # flag that avoids it slows small batches, so it is the user's choice, said here
+    batch = num_seeds * max(config.num_envs, config.eval_episodes)
+    flag = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+    if (
+        batch > 2048
+        and jax.default_backend() == "cpu"
+        and flag not in os.environ.get("XLA_FLAGS", "")
+    ):
+        print(
+            f"mbpo-train: warning: {batch} environments step together (seeds x eval episodes) "
+            f"on the CPU, where jaxlib 0.10.x can hang above 2048; if it stalls, rerun with "
+            f"XLA_FLAGS={flag}",
+            file=sys.stderr,
+        )
+
+
 def run(args) -> int:
     from mbpo_jax import checkpoint, replay
     from mbpo_jax.logger import JsonlWriter, peak_memory_gib
@@ -112,6 +130,7 @@ def run(args) -> int:
     config, saved, seeds, out = _resolve_config(args)
     if out is None:
         raise ValueError("--out DIR is required (or --resume DIR)")
+    _warn_cpu_large_batch(config, len(seeds))
     algo = MBPO(config)
     num_epochs = math.ceil(config.total_steps / config.steps_per_epoch)
     ckpt_dir = os.path.join(out, "checkpoints")

@@ -82,3 +82,20 @@ def test_missing_and_corrupt_checkpoints(run_dir, tmp_path, capsys):
     (broken / "config.json").write_text("{")
     assert main(["--resume", str(broken)]) == 2
     assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_warns_of_the_cpu_large_batch_hang_only_above_2048(capsys, monkeypatch):
+    import dataclasses
+
+    from mbpo_jax.config import preset
+    from scripts.train import _warn_cpu_large_batch
+
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    cfg = dataclasses.replace(preset("hopper"), eval_episodes=100)
+    _warn_cpu_large_batch(cfg, 20)  # 2,000 environments: no warning
+    assert capsys.readouterr().err == ""
+    _warn_cpu_large_batch(cfg, 21)  # 2,100
+    assert "2100 environments" in capsys.readouterr().err
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+    _warn_cpu_large_batch(cfg, 21)
+    assert capsys.readouterr().err == ""
