@@ -20,41 +20,6 @@ def _load(name):
     return module
 
 
-def test_env_throughput_writes_each_row_as_it_arrives(tmp_path, monkeypatch):
-    bench = _load("env_throughput")
-    out = tmp_path / "env.json"
-    seen = []
-    measure = bench.measure
-
-    def spy(env, batch, steps, repeats):
-        # the JSON on disk before this row is measured holds every earlier row
-        seen.append(len(json.loads(out.read_text())["rows"]) if out.exists() else 0)
-        return measure(env, batch, steps, repeats)
-
-    monkeypatch.setattr(bench, "measure", spy)
-    rows = bench.main(
-        [
-            "--envs",
-            "ohob_cube",
-            "--physics",
-            "fast",
-            "--batch-sizes",
-            "1",
-            "2",
-            "--steps",
-            "2",
-            "--repeats",
-            "1",
-            "--out",
-            str(out),
-        ]
-    )
-    assert seen == [0, 1]
-    saved = json.loads(out.read_text())["rows"]
-    assert [r["batch"] for r in saved] == [1, 2] == [r["batch"] for r in rows]
-    assert all(r["steps_per_s"] > 0 and r["env"] == "ohob_cube" for r in saved)
-
-
 def test_sac_vs_brax_writes_the_first_agent_before_the_second_runs(tmp_path, monkeypatch):
     bench = _load("sac_vs_brax")
     out = tmp_path / "svb.json"
@@ -93,7 +58,7 @@ def test_sac_vs_brax_writes_the_first_agent_before_the_second_runs(tmp_path, mon
     assert project["grad_updates_per_s"] > 0 and len(project["curve"]) == 2
 
 
-def test_env_throughput_runs_large_cpu_batches_in_a_child_with_the_hang_workaround(
+def test_env_throughput_writes_rows_as_they_arrive_and_runs_large_cpu_batches_in_a_child(
     tmp_path, monkeypatch
 ):
     # jaxlib 0.10.2's CPU runtime never completes Hopper/HalfCheetah at batch 4096 without the
@@ -102,10 +67,19 @@ def test_env_throughput_runs_large_cpu_batches_in_a_child_with_the_hang_workarou
     monkeypatch.setattr(bench, "CPU_LARGE_BATCH", 1)  # batch 2 counts as large here
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     out = tmp_path / "env.json"
+    run_with_flag = bench._run_with_flag
+
+    def child(args, batch_sizes):
+        # the parent's row is on disk before the child starts (a time cap keeps it)
+        assert [r["batch"] for r in json.loads(out.read_text())["rows"]] == [1]
+        assert batch_sizes == [2]
+        return run_with_flag(args, batch_sizes)
+
+    monkeypatch.setattr(bench, "_run_with_flag", child)
     args = ["--envs", "ohob_cube", "--physics", "fast", "--batch-sizes", "1", "2"]
     rows = bench.main([*args, "--steps", "2", "--repeats", "1", "--out", str(out)])
     assert [r["batch"] for r in rows] == [1, 2]
     assert bench.CPU_LARGE_BATCH_FLAG not in rows[0]["xla_flags"]
     assert bench.CPU_LARGE_BATCH_FLAG in rows[1]["xla_flags"]
-    assert rows[1]["steps_per_s"] > 0
+    assert all(r["steps_per_s"] > 0 and r["env"] == "ohob_cube" for r in rows)
     assert json.loads(out.read_text())["rows"] == rows
