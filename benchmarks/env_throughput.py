@@ -36,9 +36,8 @@ import envs
 from mbpo_jax.logger import write_results
 
 _NOT_MJX = {"point_mass"}
-# the CPU hang workaround (module docstring): the flag, and the largest batch that runs without it
-CPU_LARGE_BATCH_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
-CPU_LARGE_BATCH = 2048
+# the CPU hang workaround (module docstring)
+CPU_LARGE_BATCH, CPU_LARGE_BATCH_FLAG = envs.CPU_LARGE_BATCH, envs.CPU_LARGE_BATCH_FLAG
 
 
 def measure(env, batch: int, steps: int, repeats: int) -> dict[str, float]:

@@ -15,6 +15,12 @@ from brax.envs.base import Env
 
 from envs.base import MjxEnv, ResampleAutoReset, wrap_for_training
 
+# jaxlib 0.10.2's CPU runtime never completes a Hopper or HalfCheetah step above this batch (2048
+# runs, 4096 hangs with every thread idle) unless XLA_FLAGS holds this flag, which in turn slows
+# small batches (Hopper batch 4: 1,337 -> 872 steps/s); DEVELOPING.md, "Known problem".
+CPU_LARGE_BATCH = 2048
+CPU_LARGE_BATCH_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
 # name -> "module:Class"; imported lazily so `import envs` stays cheap.
 _REGISTRY: dict[str, str] = {
     "hopper": "envs.hopper:Hopper",

@@ -105,19 +105,21 @@ def _resolve_config(args):
 
 
 def _warn_cpu_large_batch(config, num_seeds: int) -> None:
-    # jaxlib 0.10.2's CPU runtime can hang on MJX steps above batch 2048 (DEVELOPING.md); the
-    # flag that avoids it slows small batches, so it is the user's choice, said here
+    # the jaxlib 0.10.x CPU hang (envs.CPU_LARGE_BATCH); the flag that avoids it slows small
+    # batches, so it is the user's choice, said here
+    import envs
+
     batch = num_seeds * max(config.num_envs, config.eval_episodes)
-    flag = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+    flag = envs.CPU_LARGE_BATCH_FLAG
     if (
-        batch > 2048
+        batch > envs.CPU_LARGE_BATCH
         and jax.default_backend() == "cpu"
         and flag not in os.environ.get("XLA_FLAGS", "")
     ):
         print(
             f"mbpo-train: warning: {batch} environments step together (seeds x eval episodes) "
-            f"on the CPU, where jaxlib 0.10.x can hang above 2048; if it stalls, rerun with "
-            f"XLA_FLAGS={flag}",
+            f"on the CPU, where jaxlib 0.10.x can hang above {envs.CPU_LARGE_BATCH}; if it "
+            f"stalls, rerun with XLA_FLAGS={flag}",
             file=sys.stderr,
         )
 
