@@ -84,7 +84,7 @@ run_part() {
     timeout 100 python3 benchmarks/env_throughput.py --envs hopper --batch-sizes 4 --physics \
       --solver 4:2 4:1 --steps 50 --repeats 2 2>&1 | grep -E "^# hopper|rror"
     ;;
-  *) return 1 ;;
+  *) echo "gpu_run.sh: unknown part $1 (sac, plan, profile, xla)" ;;
   esac
 }
 case "$part" in
@@ -92,7 +92,7 @@ case "$part" in
     # one or more named parts in a row: gpu_run.sh sac plan
     for p in "$part" "$@"; do
       echo "## part $p"
-      run_part "$p" || echo "gpu_run.sh: unknown part $p"
+      run_part "$p"  # a part capped by its timeout goes on to the next
     done
     ;;
   train_bg)
