@@ -72,6 +72,51 @@ def measure(env, batch: int, steps: int, repeats: int) -> dict[str, float]:
     return {"compile_s": compile_s, "run_s": best, "steps_per_s": batch * steps / best}
 
 
+_FLAG_NAME = CPU_LARGE_BATCH_FLAG.split("=")[0]
+
+
+def _xla_flags() -> str:
+    return os.environ.get("XLA_FLAGS", "")
+
+
+def _run_with_flag(args: argparse.Namespace, batch_sizes: list[int]) -> list[dict]:
+    """The rows of `batch_sizes`, measured by this script in a child with the hang workaround."""
+    print(f"# batches {batch_sizes}: in a child process with {CPU_LARGE_BATCH_FLAG}", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "rows.json")
+        cmd = [
+            sys.executable,
+            os.path.abspath(__file__),
+            "--envs",
+            *args.envs,
+            "--physics",
+            *args.physics,
+            "--solver",
+            *args.solver,
+            "--steps",
+            str(args.steps),
+            "--repeats",
+            str(args.repeats),
+            "--batch-sizes",
+            *map(str, batch_sizes),
+            "--out",
+            out,
+        ]
+        env = dict(os.environ, XLA_FLAGS=f"{_xla_flags()} {CPU_LARGE_BATCH_FLAG}".strip())
+        proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True)
+        # its per-row lines, not its table (the parent prints one table for all rows)
+        print(
+            "".join(line for line in proc.stdout.splitlines(True) if line.startswith("# ")),
+            end="",
+            flush=True,
+        )
+        if not os.path.exists(out):
+            print(f"# child for batches {batch_sizes} wrote no rows (exit {proc.returncode})")
+            return []
+        with open(out) as f:
+            return json.load(f)["rows"]
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     default_envs = [n for n in envs.names() if n not in _NOT_MJX]
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -88,10 +133,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
         help="extra rows with the solver capped at ITER Newton / LS line-search iterations",
     )
     p.add_argument("--out", type=str, default=None, help="write the rows as JSON here")
+    p.add_argument(
+        "--no-cpu-workaround",
+        action="store_true",
+        help=f"run large CPU batches in this process under the caller's XLA_FLAGS (to reproduce "
+        f"the hang or probe other flags; without it batches above {CPU_LARGE_BATCH} get "
+        f"{CPU_LARGE_BATCH_FLAG} in a child)",
+    )
     args = p.parse_args(argv)
     large = [b for b in args.batch_sizes if b > CPU_LARGE_BATCH]
     child = None
-    if large and jax.default_backend() == "cpu" and _FLAG_NAME not in _xla_flags():
+    workaround = not args.no_cpu_workaround and _FLAG_NAME not in _xla_flags()
+    if large and workaround and jax.default_backend() == "cpu":
         args.batch_sizes = [b for b in args.batch_sizes if b <= CPU_LARGE_BATCH]
         child = large
 
@@ -139,51 +192,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.out:
         print(f"wrote {args.out}")
     return rows
-
-
-_FLAG_NAME = CPU_LARGE_BATCH_FLAG.split("=")[0]
-
-
-def _xla_flags() -> str:
-    return os.environ.get("XLA_FLAGS", "")
-
-
-def _run_with_flag(args: argparse.Namespace, batch_sizes: list[int]) -> list[dict]:
-    """The rows of `batch_sizes`, measured by this script in a child with the hang workaround."""
-    print(f"# batches {batch_sizes}: in a child process with {CPU_LARGE_BATCH_FLAG}", flush=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "rows.json")
-        cmd = [
-            sys.executable,
-            os.path.abspath(__file__),
-            "--envs",
-            *args.envs,
-            "--physics",
-            *args.physics,
-            "--solver",
-            *args.solver,
-            "--steps",
-            str(args.steps),
-            "--repeats",
-            str(args.repeats),
-            "--batch-sizes",
-            *map(str, batch_sizes),
-            "--out",
-            out,
-        ]
-        env = dict(os.environ, XLA_FLAGS=f"{_xla_flags()} {CPU_LARGE_BATCH_FLAG}".strip())
-        proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True)
-        # its per-row lines, not its table (the parent prints one table for all rows)
-        print(
-            "".join(line for line in proc.stdout.splitlines(True) if line.startswith("# ")),
-            end="",
-            flush=True,
-        )
-        if not os.path.exists(out):
-            print(f"# child for batches {batch_sizes} wrote no rows (exit {proc.returncode})")
-            return []
-        with open(out) as f:
-            return json.load(f)["rows"]
 
 
 if __name__ == "__main__":

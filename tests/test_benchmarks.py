@@ -83,3 +83,28 @@ def test_env_throughput_writes_rows_as_they_arrive_and_runs_large_cpu_batches_in
     assert bench.CPU_LARGE_BATCH_FLAG in rows[1]["xla_flags"]
     assert all(r["steps_per_s"] > 0 and r["env"] == "ohob_cube" for r in rows)
     assert json.loads(out.read_text())["rows"] == rows
+
+
+def test_env_throughput_no_cpu_workaround_keeps_large_batches_in_process(monkeypatch):
+    # the option that reproduces the hang (or probes other flags) must not hand off to a child
+    bench = _load("env_throughput")
+    monkeypatch.setattr(bench, "CPU_LARGE_BATCH", 1)
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.setattr(
+        bench, "measure", lambda *a: {"compile_s": 0.0, "run_s": 1.0, "steps_per_s": 1.0}
+    )
+    monkeypatch.setattr(bench, "_run_with_flag", lambda *a: pytest.fail("ran a child"))
+    rows = bench.main(
+        [
+            "--envs",
+            "ohob_cube",
+            "--physics",
+            "fast",
+            "--batch-sizes",
+            "1",
+            "2",
+            "--no-cpu-workaround",
+        ]
+    )
+    assert [r["batch"] for r in rows] == [1, 2]
+    assert all(r["xla_flags"] == "" for r in rows)
