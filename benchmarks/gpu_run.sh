@@ -53,13 +53,18 @@ run_part() {
     # issue 8: PETS and random shooting on the OHOB cube, PETS on HalfCheetah (metrics.jsonl
     # is written per epoch, so a capped run still leaves its curve). OHOB episodes end on
     # capture, which random shooting reached within 200 steps in the earlier runs.
-    timeout "${PLAN_S:-180}" python3 -m scripts.plan --algo pets --env ohob_cube --seeds 0 1 2 \
-      --epochs 10 --episode-length 200 --out "$RES/pets_ohob" 2>&1 | grep -v warp | tail -3
-    timeout "${PLAN_S:-180}" python3 -m scripts.plan --algo random_shooting --env ohob_cube \
-      --seeds 0 1 2 --epochs 10 --episode-length 200 --out "$RES/rs_ohob" 2>&1 \
-      | grep -v warp | tail -3
-    timeout "${PLAN_S:-180}" python3 -m scripts.plan --algo pets --env halfcheetah --seeds 0 \
-      --epochs 6 --episode-length 1000 --out "$RES/pets_cheetah" 2>&1 | grep -v warp | tail -3
+    # PLAN_RUNS picks a subset (default: all three, in this order).
+    for r in ${PLAN_RUNS:-pets_ohob rs_ohob pets_cheetah}; do
+      case "$r" in
+      pets_ohob) args="--algo pets --env ohob_cube --seeds 0 1 2 --epochs 10 --episode-length 200" ;;
+      rs_ohob) args="--algo random_shooting --env ohob_cube --seeds 0 1 2 --epochs 10 --episode-length 200" ;;
+      pets_cheetah) args="--algo pets --env halfcheetah --seeds 0 --epochs 6 --episode-length 1000" ;;
+      *) echo "gpu_run.sh: unknown PLAN_RUNS entry $r (pets_ohob rs_ohob pets_cheetah)"; continue ;;
+      esac
+      echo "# plan $r: $args"
+      timeout "${PLAN_S:-180}" python3 -m scripts.plan $args --out "$RES/$r" 2>&1 \
+        | grep -v warp | tail -"${PLAN_TAIL:-3}"
+    done
     ;;
   profile)
     # issue 7: the per-seed-count profile (one exploration epoch, one timed epoch per count)
