@@ -27,6 +27,13 @@ stopping on the holdout MSE with a best snapshot per member, and an epoch cap, a
 `lax.while_loop`s whose trip counts depend on the traced size, so the cost grows with the data
 and the program never changes. Elites are the `num_elites` members with the lowest holdout MSE
 (papers/001, section II-A "Elite selection").
+
+`step` samples one transition per row; its modes (`STEP_MODES`, PETS section 5 propagation):
+"random_elite" (an independent uniform elite per row: MBPO, TS-1; all B elites evaluated on
+every row), "stratified_elite" (TS-1 with the rows split evenly over the elites by a random
+permutation: same uniform elite per row, each row evaluated by its own elite only, B times
+fewer network passes; the planners' TS-1), "member" (a given member per row: TS-inf) and
+"mean" (the elites' mean, no noise).
 """
 
 from __future__ import annotations
@@ -60,7 +67,7 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "leaky_relu": nn.leaky_relu,
 }
 
-STEP_MODES = ("random_elite", "member", "mean")
+STEP_MODES = ("random_elite", "stratified_elite", "member", "mean")
 
 # Initial log-variance bounds in normalised target space (PETS/MBPO: max 0.5, min -10).
 MAX_LOGVAR_INIT = 0.5
@@ -611,14 +618,23 @@ class DynamicsEnsemble:
 
     # ----------------------------------------------------------------- prediction
 
-    def _predict_params(
-        self, state: EnsembleState, params: Params, obs: jax.Array, action: jax.Array
+    def _predict_rows(
+        self,
+        state: EnsembleState,
+        obs: jax.Array,
+        action: jax.Array,
+        apply_fn: Callable[[jax.Array], tuple[jax.Array, jax.Array | None]],
     ) -> tuple[jax.Array, jax.Array]:
-        """De-normalised (mean, logvar) [K, ..., T] of the K members stacked in `params`."""
+        """De-normalised (mean, logvar) [K, ..., T] of `apply_fn` on the normalised input rows.
+
+        The one place where inputs are normalised and outputs de-normalised. `apply_fn` maps the
+        normalised rows x [R, I] (R = prod of obs's leading axes) to (mean [K, R, T], logvar
+        [K, R, T] or None for the deterministic model) in normalised target space.
+        """
         batch_shape = obs.shape[:-1]
         x = normalizer.normalize(state.input_stats, self.inputs(obs, action))
         x = x.reshape((-1, self.input_size))
-        mean, logvar = jax.vmap(lambda p: self.net.apply(p, x))(params)
+        mean, logvar = apply_fn(x)
         std = state.target_stats.std
         mean = mean * std + state.target_stats.mean
         # Raw-unit variance is var * std^2; the deterministic model has zero variance.
@@ -626,6 +642,48 @@ class DynamicsEnsemble:
         k = mean.shape[0]
         shape = (k, *batch_shape, self.target_size)
         return mean.reshape(shape), logvar.reshape(shape)
+
+    def _predict_params(
+        self, state: EnsembleState, params: Params, obs: jax.Array, action: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """De-normalised (mean, logvar) [K, ..., T] of the K members stacked in `params`."""
+        return self._predict_rows(
+            state, obs, action, lambda x: jax.vmap(lambda p: self.net.apply(p, x))(params)
+        )
+
+    def _predict_stratified(
+        self, state: EnsembleState, obs: jax.Array, action: jax.Array, key: PRNGKey
+    ) -> tuple[jax.Array, jax.Array]:
+        """(mean, logvar) [..., T] of each row under one elite, stratified over the rows.
+
+        The R rows are padded to R' = B * ceil(R / B) slots, a uniform random permutation of the
+        slots is split into B groups of R' / B, and group j is evaluated by elite j only; padded
+        slots are dropped afterwards. Each elite thus sees exactly R' / B slots (the real rows
+        per elite differ by at most R' - R < B), and each row's slot, hence its elite, is
+        uniform: the same marginal as "random_elite" with B times fewer network evaluations.
+        """
+        params = self.elite_params(state)
+        b = self.config.num_elites
+
+        def apply_fn(x):
+            rows = x.shape[0]
+            group = -(-rows // b)  # ceil(R / B)
+            slots = b * group
+            perm = jax.random.permutation(key, slots).astype(jnp.int32)  # slot s holds row perm[s]
+            x = jnp.pad(x, ((0, slots - rows), (0, 0)))  # rows >= R are padding
+            groups = x[perm].reshape(b, group, self.input_size)
+            mean, logvar = jax.vmap(self.net.apply)(params, groups)  # [B, R'/B, T] each
+            # Inverse permutation: row r sits in slot inv[r]; only the R real rows are gathered.
+            inv = jnp.zeros((slots,), jnp.int32).at[perm].set(jnp.arange(slots, dtype=jnp.int32))
+            inv = inv[:rows]
+
+            def unpermute(y):
+                return y.reshape(slots, -1)[inv][None]
+
+            return unpermute(mean), None if logvar is None else unpermute(logvar)
+
+        mean, logvar = self._predict_rows(state, obs, action, apply_fn)
+        return mean[0], logvar[0]
 
     def predict(
         self, state: EnsembleState, obs: jax.Array, action: jax.Array
@@ -676,7 +734,17 @@ class DynamicsEnsemble:
 
         Modes (PETS section 5 propagation; MBPO appendix C):
           "random_elite": each row draws a uniformly random elite and samples its Gaussian
-              (MBPO; PETS TS-1). Only the B elites are evaluated.
+              (MBPO; PETS TS-1). Rows draw independently; every row is evaluated by all B
+              elites and one prediction is kept (B network passes per row).
+          "stratified_elite": PETS TS-1 (section 5, where rows draw independently) with the
+              elites drawn without replacement over the rows instead: a random permutation of
+              the N rows is split into B equal groups (rows padded to B * ceil(N / B), padding
+              dropped), one group per elite, each row then samples its elite's Gaussian.
+              Each row's elite is still uniform over the elites (as in "random_elite"), but
+              the rows are no longer independent: every elite gets exactly ceil(N / B) slots
+              (stratified sampling, lower variance of the per-elite share). Each group is
+              evaluated only by its own elite: one network pass per row, B times fewer than
+              "random_elite". Used by the planners' TS-1.
           "member": row i samples the Gaussian of member `member_idx[i]` (an index into all M
               members, in [0, M); pass `state.elites[j]` to address elites) - PETS TS-inf.
           "mean": mean over the elites of their means, no noise.
@@ -700,18 +768,26 @@ class DynamicsEnsemble:
             mean, _ = self._predict_params(state, self.elite_params(state), obs, action)
             sample = jnp.mean(mean, axis=0)
         else:
-            if mode == "random_elite":
-                mean, logvar = self._predict_params(state, self.elite_params(state), obs, action)
-                idx = jax.random.randint(key_member, obs.shape[:-1], 0, self.config.num_elites)
+            if mode == "stratified_elite":
+                # PETS (Chua et al. 2018, section 5) TS-1 with the elites sampled without
+                # replacement over the rows: one network pass per row instead of B, and a
+                # lower-variance (stratified) split of the rows over the elites. Rows are no
+                # longer independent, but each row's elite is still uniform over the elites.
+                mean, logvar = self._predict_stratified(state, obs, action, key_member)
             else:
-                if member_idx is None:
-                    raise ValueError('mode="member" needs member_idx [N]')
-                chex.assert_shape(member_idx, obs.shape[:-1])
-                mean, logvar = self.predict(state, obs, action)
-                idx = member_idx.astype(jnp.int32)
-            pick = idx[None, ..., None]
-            mean = jnp.take_along_axis(mean, pick, axis=0)[0]
-            logvar = jnp.take_along_axis(logvar, pick, axis=0)[0]
+                if mode == "random_elite":
+                    params = self.elite_params(state)
+                    mean, logvar = self._predict_params(state, params, obs, action)
+                    idx = jax.random.randint(key_member, obs.shape[:-1], 0, self.config.num_elites)
+                else:
+                    if member_idx is None:
+                        raise ValueError('mode="member" needs member_idx [N]')
+                    chex.assert_shape(member_idx, obs.shape[:-1])
+                    mean, logvar = self.predict(state, obs, action)
+                    idx = member_idx.astype(jnp.int32)
+                pick = idx[None, ..., None]
+                mean = jnp.take_along_axis(mean, pick, axis=0)[0]
+                logvar = jnp.take_along_axis(logvar, pick, axis=0)[0]
             noise = jax.random.normal(key_noise, mean.shape, mean.dtype)
             sample = mean + jnp.exp(0.5 * logvar) * noise
         next_obs = obs + sample[..., : self.obs_size]

@@ -363,6 +363,110 @@ def test_random_elite_draws_every_elite_equally_often():
     assert 0 < float(jnp.std(nxt[:, 0] - jnp.rint(nxt[:, 0]))) < 0.02  # noise is sampled
 
 
+STRAT_CFG = dataclasses.replace(TINY_CFG, num_members=5, num_elites=3)
+STRAT_ELITES = (4, 1, 2)
+
+
+def _random_state(model, seed=0, elites=STRAT_ELITES):
+    """Random-init members (distinct predictions), the given elites, non-identity normalisers."""
+    state = _jit(model, "init")(jax.random.PRNGKey(seed))
+    i, t = model.input_size, model.target_size
+    return state.replace(
+        elites=jnp.asarray(elites, jnp.int32),
+        input_stats=normalizer.NormalizerState(
+            mean=jnp.linspace(-0.5, 0.5, i), var=jnp.linspace(0.5, 2.0, i), count=jnp.float32(9)
+        ),
+        target_stats=normalizer.NormalizerState(
+            mean=jnp.linspace(0.1, 0.3, t), var=jnp.linspace(0.2, 0.4, t), count=jnp.float32(9)
+        ),
+    )
+
+
+def _stratified_members(model, state, obs, act, key):
+    """Member used by every row of a "stratified_elite" step, recovered independently.
+
+    Every member's Gaussian sample is rebuilt from `predict` (all M members, one pass over all
+    rows) and the noise `step` draws from `key`; each row must match exactly one member.
+    """
+    nxt, rew = _jit(model, "step")(state, obs, act, key, mode="stratified_elite")
+    assert nxt.shape == obs.shape and rew.shape == obs.shape[:-1]
+    assert nxt.dtype == rew.dtype == jnp.float32
+    out = np.asarray(nxt - obs)
+    if model.config.learn_reward:
+        out = np.concatenate([out, np.asarray(rew)[..., None]], -1)
+    else:
+        np.testing.assert_array_equal(rew, np.zeros(obs.shape[:-1]))
+    mean, lv = (np.asarray(v) for v in _jit(model, "predict")(state, obs, act))
+    noise = np.asarray(jax.random.normal(jax.random.split(key)[1], mean.shape[1:]))
+    cand = mean + np.exp(0.5 * lv) * noise  # [M, ..., T]
+    err = np.max(np.abs(cand - out[None]), axis=-1)  # [M, ...]
+    match = err < 1e-4
+    assert np.all(match.sum(0) == 1), err  # (a) exactly one member's sample per row
+    assert np.all(np.sort(err, axis=0)[1] > 1e-3)  # unambiguous: the others are far off
+    return np.argmax(match, axis=0)
+
+
+def test_stratified_elite_rows_use_their_own_elite_with_equal_counts():
+    model = DynamicsEnsemble(STRAT_CFG, 2, 1)
+    state = _random_state(model)
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.uniform(-1, 1, (30, 2)), jnp.float32)
+    act = jnp.asarray(rng.uniform(-1, 1, (30, 1)), jnp.float32)
+    key = jax.random.key(7)
+    # N = 30 divisible by B = 3: exactly N / B rows per elite, non-elites never used.
+    members = _stratified_members(model, state, obs, act, key)
+    assert np.isin(members, STRAT_ELITES).all()  # (c)
+    np.testing.assert_array_equal(np.bincount(members, minlength=5)[list(STRAT_ELITES)], 10)
+    # (d) same key -> same result; another key -> another assignment.
+    again = _jit(model, "step")(state, obs, act, key, mode="stratified_elite")
+    first = _jit(model, "step")(state, obs, act, key, mode="stratified_elite")
+    for x, y in zip(again, first, strict=True):
+        np.testing.assert_array_equal(x, y)
+    other = _stratified_members(model, state, obs, act, jax.random.key(8))
+    assert (other != members).any()
+    np.testing.assert_array_equal(np.bincount(other, minlength=5)[list(STRAT_ELITES)], 10)
+
+
+def test_stratified_elite_leading_axes_and_deterministic_model():
+    model = DynamicsEnsemble(STRAT_CFG, 2, 1)
+    state = _random_state(model, seed=1)
+    rng = np.random.default_rng(1)
+    obs = jnp.asarray(rng.uniform(-1, 1, (2, 7, 2)), jnp.float32)
+    act = jnp.asarray(rng.uniform(-1, 1, (2, 7, 1)), jnp.float32)
+    members = _stratified_members(model, state, obs, act, jax.random.key(0))
+    assert members.shape == (2, 7)
+    # N = 14 not divisible by B = 3: 15 slots of 5 per elite, 1 padding -> counts 5, 5, 4.
+    np.testing.assert_array_equal(
+        np.sort(np.bincount(members.ravel(), minlength=5)), [0, 0, 4, 5, 5]
+    )
+    assert np.isin(members, STRAT_ELITES).all()
+    # Deterministic model without reward head (the config of the test above, so its init is
+    # compiled once): each row is one elite's mean, zero reward; 3 members, elites 2 and 0.
+    cfg = dataclasses.replace(TINY_CFG, probabilistic=False, learn_reward=False, bootstrap=True)
+    det = DynamicsEnsemble(cfg, 2, 1)
+    state = _random_state(det, elites=(2, 0))
+    members = _stratified_members(det, state, obs, act, jax.random.key(0))
+    np.testing.assert_array_equal(np.bincount(members.ravel(), minlength=3), [7, 0, 7])
+
+
+def test_stratified_elite_each_row_draws_each_elite_uniformly():
+    model = DynamicsEnsemble(STRAT_CFG, 2, 1)
+    state = _marked_state(model, elites=STRAT_ELITES)  # member m predicts reward ~ m
+    n, k = 10, 3000
+    obs, act = jnp.zeros((n, 2)), jnp.zeros((n, 1))
+    step = jax.jit(
+        jax.vmap(lambda key: model.step(state, obs, act, key, mode="stratified_elite")[1])
+    )
+    drawn = np.rint(np.asarray(step(jax.random.split(jax.random.key(0), k)))).astype(int)
+    counts = np.stack([np.bincount(row, minlength=5) for row in drawn.T])  # [N, M] over keys
+    assert np.all(counts[:, [0, 3]] == 0)
+    # Per row, Binomial(k, 1/3): sd ~ 26, a 150 band is ~6 sd.
+    assert np.all(np.abs(counts[:, list(STRAT_ELITES)] - k / 3) < 150), counts
+    # Within each call: 12 slots of 4 per elite, 2 padding -> 2..4 rows per elite.
+    per_call = np.stack([np.bincount(row, minlength=5) for row in drawn])  # [K, M]
+    assert np.all((per_call[:, list(STRAT_ELITES)] >= 2) & (per_call[:, list(STRAT_ELITES)] <= 4))
+
+
 def test_member_and_mean_modes_and_shapes():
     cfg = dataclasses.replace(TINY_CFG, num_members=5, num_elites=3)
     model = DynamicsEnsemble(cfg, 2, 1)

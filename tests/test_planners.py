@@ -137,6 +137,9 @@ class _FakeEnsemble:
             m = member_idx.astype(obs.dtype)
         elif mode == "random_elite":
             m = state.elites[jax.random.randint(key, obs.shape[:-1], 0, state.elites.shape[0])]
+        elif mode == "stratified_elite":  # rows split evenly over the elites
+            slot = jax.random.permutation(key, obs.shape[0])
+            m = state.elites[slot % state.elites.shape[0]]
         else:
             m = jnp.zeros(obs.shape[:-1])
         return obs + 1.0 + m[:, None].astype(obs.dtype), jnp.zeros(obs.shape[:-1])
@@ -202,6 +205,9 @@ def test_ts_inf_keeps_each_particle_on_one_member():
     inc = np.stack([np.asarray(t[:, 0]) for t in traj])
     assert np.isin(inc - 1, np.asarray(elites)).all()
     assert (inc != inc[:1]).any()
+    # TS-1 is the stratified mode: at every step each elite moves 18 / 3 rows
+    for e in np.asarray(elites):
+        np.testing.assert_array_equal((inc - 1 == e).sum(1), 6)
 
 
 def test_poplin_p_perturbs_only_parameters():

@@ -1,9 +1,12 @@
 """Adapters from a `DynamicsEnsemble` to a planner's `PlanningModel` (PETS trajectory sampling).
 
 The ensemble's contract (DEVELOPING.md): `model.step(state, obs [N, O], action [N, A], key,
-mode=..., member_idx=...) -> (next_obs, reward)` with modes "random_elite", "member", "mean",
-and `state.elites` int32 [B]. The planner passes the particle index of each row, which is what
-TS-inf needs to keep a particle on one member for the whole horizon.
+mode=..., member_idx=...) -> (next_obs, reward)` with modes "random_elite", "stratified_elite",
+"member", "mean", and `state.elites` int32 [B]. The planner passes the particle index of each
+row, which is what TS-inf needs to keep a particle on one member for the whole horizon. TS-1
+uses "stratified_elite": each row's elite is uniform as in PETS, but the rows are split evenly
+over the elites so each row is evaluated by one network instead of all B (Chua et al. 2018,
+section 5; MBPO's rollouts keep the independent "random_elite").
 """
 
 from __future__ import annotations
@@ -46,7 +49,9 @@ def ensemble_model(
         model: a `DynamicsEnsemble` (hashable; static under jit).
         reward_fn: the environment's reward function of (obs, action, next_obs).
         termination_fn: the environment's termination function, or None.
-        propagation: "ts1" (PETS TS-1: a random elite per row and step, mode "random_elite"),
+        propagation: "ts1" (PETS TS-1: a uniformly random elite per row and step, drawn
+            stratified over the rows - each elite gets an equal share of the rows of a step -
+            with mode "stratified_elite", one network pass per row),
             "tsinf" (PETS TS-inf: one elite per particle for the horizon, mode "member"), or
             "mean" (the elites' mean prediction, no sampling; Nagabandi-style deterministic).
 
@@ -59,7 +64,7 @@ def ensemble_model(
 
         def dynamics_fn(state, obs, action, key, particle):
             del particle
-            return model.step(state, obs, action, key, mode="random_elite")[0]
+            return model.step(state, obs, action, key, mode="stratified_elite")[0]
 
     elif propagation == "tsinf":
 
