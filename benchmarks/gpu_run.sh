@@ -32,6 +32,8 @@ monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
     sleep 15
     line=$(grep -v warp /tmp/hopper_train.log | tail -n 1)
     [ "$line" != "$last" ] && echo "$line" && last=$line
+    # into $OUT at every poll: a call stopped by its time limit skips the EXIT trap
+    cp "$RUN"/metrics.jsonl /tmp/hopper_train.log "$OUT"/ 2>/dev/null
   done
   cp "$RUN"/metrics.jsonl "$RUN"/config.json /tmp/hopper_train.log "$RES"/ 2>/dev/null
   cp "$RUN"/metrics.jsonl "$OUT"/ 2>/dev/null

@@ -195,7 +195,9 @@ def run(args) -> int:
                 record["eval/return_std"] = returns.std(axis=1)
                 record["time/eval"] = time.perf_counter() - t_eval
             if args.profile_every and (epoch + 1 - start_epoch) % args.profile_every == 0:
-                split = algo.epoch_time_split(algo.profile_components(state))
+                # one timed call per phase after its warm-up: the phases take seconds on the
+                # card, and every extra repeat of the env phase is a whole epoch of physics
+                split = algo.epoch_time_split(algo.profile_components(state, repeats=1))
             if split is not None:
                 record.update({f"time/split/{k}": v for k, v in split.items()})
             peak = peak_memory_gib()
