@@ -44,8 +44,8 @@ run_part() {
   case "$1" in
   sac)
     # issue 5: model-free SAC, the project's agent and Brax's, same budget and card, each side
-    # in its own capped process (Brax's compile alone is minutes)
-    for side in project brax; do
+    # in its own capped process (Brax's compile alone is minutes); SAC_SIDES picks a subset
+    for side in ${SAC_SIDES:-project brax}; do
       timeout "${SAC_S:-240}" python3 benchmarks/sac_vs_brax.py --env hopper --physics fast \
         --num-timesteps 100000 --num-envs 64 --epochs 4 --eval-episodes 16 --only "$side" \
         --out "$RES/sac_vs_brax_$side.json" 2>&1 | grep -v warp | tail -4
