@@ -60,7 +60,7 @@ run_part() {
       case "$r" in
       pets_ohob) args="--algo pets --env ohob_cube --seeds 0 1 2 --epochs 10 --episode-length 200" ;;
       rs_ohob) args="--algo random_shooting --env ohob_cube --seeds 0 1 2 --epochs 10 --episode-length 200" ;;
-      pets_cheetah) args="--algo pets --env halfcheetah --seeds 0 --epochs 6 --episode-length 1000" ;;
+      pets_cheetah) args="--algo pets --env halfcheetah --env-option physics=fast --seeds 0 --epochs 6 --episode-length 1000" ;;
       *) echo "gpu_run.sh: unknown PLAN_RUNS entry $r (pets_ohob rs_ohob pets_cheetah)"; continue ;;
       esac
       echo "# plan $r: $args"
