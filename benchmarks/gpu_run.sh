@@ -18,7 +18,9 @@ OUT=${OUT:-/tmp/out}
 RES=/tmp/res
 export RES  # for command lines given as PART (the last case below)
 rm -rf "$RES" && mkdir -p "$OUT" "$RES"
-trap 'tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null' EXIT
+pack() { tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null; }
+# packed on exit and after every run: a call cut off at its time limit skips the trap
+trap pack EXIT
 nvidia-smi 2>/dev/null --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$RES/gpu.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" 2>&1 | grep -v warp
 part=${1:?usage: gpu_run.sh PART... (sac plan profile xla) | train_bg SECONDS ARGS | monitor SECONDS | "COMMAND"}
@@ -49,6 +51,7 @@ run_part() {
       timeout "${SAC_S:-240}" python3 benchmarks/sac_vs_brax.py --env hopper --physics fast \
         --num-timesteps 100000 --num-envs 64 --epochs 4 --eval-episodes 16 --only "$side" \
         --out "$RES/sac_vs_brax_$side.json" 2>&1 | grep -v warp | tail -4
+      pack
     done
     ;;
   plan)
@@ -66,6 +69,7 @@ run_part() {
       echo "# plan $r: $args"
       timeout "${PLAN_S:-180}" python3 -m scripts.plan $args --out "$RES/$r" 2>&1 \
         | grep -v warp | tail -"${PLAN_TAIL:-3}"
+      pack
     done
     ;;
   profile)
