@@ -83,17 +83,24 @@ run_part() {
     # each in its own process (XLA reads the flags once); an unknown flag aborts only its own
     # row (the default; loops and conditionals as CUDA-graph nodes, in the +/- and the list
     # syntax; command buffers off; smaller graphs; Triton GEMMs)
-    for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
-      "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
-      "--xla_gpu_enable_command_buffer=" "--xla_gpu_graph_min_graph_size=1" \
-      "--xla_gpu_triton_gemm_any=true"; do
+    # XLA_SETS: '|'-separated flag sets to run instead (an empty set is the default flags)
+    default_sets="|--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+    default_sets+="|--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+    default_sets+="|--xla_gpu_enable_command_buffer=|--xla_gpu_graph_min_graph_size=1"
+    default_sets+="|--xla_gpu_triton_gemm_any=true"
+    IFS='|' read -r -a sets <<< "${XLA_SETS-$default_sets}"
+    for i in "${!sets[@]}"; do
+      flags=${sets[$i]}
       echo "# XLA_FLAGS='$flags'"
       XLA_FLAGS="$flags" timeout 70 python3 benchmarks/env_throughput.py --envs hopper \
-        --batch-sizes 4 --physics fast --steps 50 --repeats 2 2>&1 | grep -E "^# hopper|rror"
+        --batch-sizes 4 --physics fast --steps 50 --repeats 2 \
+        --out "$RES/xla_$i.json" 2>&1 | grep -E "^# hopper|rror"
+      pack
     done
     # cheaper line searches (same one-step fidelity on CPU, no CPU speed-up; see RESULTS.md)
     timeout 100 python3 benchmarks/env_throughput.py --envs hopper --batch-sizes 4 --physics \
-      --solver 4:2 4:1 --steps 50 --repeats 2 2>&1 | grep -E "^# hopper|rror"
+      --solver 4:2 4:1 --steps 50 --repeats 2 --out "$RES/solver_ls.json" 2>&1 \
+      | grep -E "^# hopper|rror"
     ;;
   *) echo "gpu_run.sh: unknown part $1 (sac, plan, profile, xla)" ;;
   esac
