@@ -15,6 +15,9 @@ from typing import Any
 from mbpo_jax.dynamics import EnsembleConfig
 from mbpo_jax.sac import SACConfig
 
+# `MBPOConfig.rollout_elites` -> the ensemble's step mode for branched rollouts
+ROLLOUT_ELITES = {"stratified": "stratified_elite", "independent": "random_elite"}
+
 
 @dataclass(frozen=True)
 class MBPOConfig:
@@ -37,6 +40,11 @@ class MBPOConfig:
         eval_episodes: parallel deterministic test episodes per evaluation.
         eval_every: epochs between evaluations.
         physics: "faithful" or "fast" MJX physics.
+        rollout_elites: how branched rollouts pick each sample's elite: "stratified" (every
+            elite takes an equal random share of the samples, each evaluated by its own elite
+            only) or "independent" (an independent uniform draw per sample, MBPO's code, which
+            evaluates every elite on every sample). Both give each sample a uniformly random
+            elite; "stratified" costs 1/B of the network passes and activation memory.
     Numbers:
         real_ratio: share of each SAC batch drawn from D_env (the rest from D_model).
         rollout_schedule: (start epoch, end epoch, min k, max k), truncated linear in the epoch.
@@ -60,6 +68,7 @@ class MBPOConfig:
     eval_episodes: int = 100
     eval_every: int = 1
     physics: str = "faithful"
+    rollout_elites: str = "stratified"
     real_ratio: float = 0.05
     rollout_schedule: tuple[int, int, int, int] = (20, 150, 1, 15)
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
@@ -103,6 +112,11 @@ class MBPOConfig:
             raise ValueError(f"env: unknown environment {self.env!r}; valid: {envs.names()}")
         if self.physics not in ("faithful", "fast"):
             raise ValueError(f"physics: must be 'faithful' or 'fast', got {self.physics!r}")
+        if self.rollout_elites not in ROLLOUT_ELITES:
+            raise ValueError(
+                f"rollout_elites: must be one of {sorted(ROLLOUT_ELITES)}, got "
+                f"{self.rollout_elites!r}"
+            )
         positive = (
             "num_envs",
             "episode_length",

@@ -29,7 +29,7 @@ from flax import struct
 
 import envs
 from mbpo_jax import replay
-from mbpo_jax.config import MBPOConfig
+from mbpo_jax.config import ROLLOUT_ELITES, MBPOConfig
 from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleState
 from mbpo_jax.replay import ReplayBuffer
 from mbpo_jax.rollout import branched_rollout, rollout_length
@@ -189,6 +189,7 @@ class MBPO:
             key,
             batch_size=self.config.rollout_batch_size,
             length=k,
+            mode=ROLLOUT_ELITES[self.config.rollout_elites],
         )
         metrics = {f"rollout/{n}": _scalar(v) for n, v in roll._asdict().items()}
         return s.replace(model_buffer=model_buffer), metrics

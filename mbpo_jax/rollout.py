@@ -62,6 +62,7 @@ def branched_rollout(
     *,
     batch_size: int,
     length: jax.Array,
+    mode: str = "random_elite",
 ) -> tuple[ReplayBuffer, RolloutMetrics]:
     """Runs `batch_size` k-step rollouts from D_env states and writes them into D_model.
 
@@ -76,6 +77,8 @@ def branched_rollout(
         key: PRNG key.
         batch_size: static number of rollouts.
         length: int32 scalar k.
+        mode: static ensemble step mode: "random_elite" (an independent elite per sample, as
+            in MBPO's code) or "stratified_elite" (equal random shares, one pass per sample).
 
     Returns:
         The updated D_model and RolloutMetrics.
@@ -84,15 +87,17 @@ def branched_rollout(
     obs = replay.sample(env_buffer, key_start, batch_size).obs
     alive = jnp.ones((batch_size,), bool)
 
+    # The trip count is k alone, with no early exit when every rollout has terminated
+    # (`alive` already masks the inserts): under the seed vmap a per-seed predicate would turn
+    # the body into a select between old and new carries, copying all of D_model every step.
     def cond(carry):
-        i, _, alive, *_ = carry
-        return (i < length) & jnp.any(alive)
+        return carry[0] < length
 
     def body(carry):
         i, obs, alive, buf, key, reward_sum, count = carry
         key, key_act, key_model = jax.random.split(key, 3)
         action = sac.act(policy_params, obs, key_act, False)
-        next_obs, reward = model.step(model_state, obs, action, key_model, mode="random_elite")
+        next_obs, reward = model.step(model_state, obs, action, key_model, mode=mode)
         done = termination_fn(obs, action, next_obs)
         batch = Transition(obs, action, reward, next_obs, done.astype(jnp.float32))
         buf = replay.insert(buf, batch, alive)

@@ -83,6 +83,8 @@ def test_bad_overrides(item, message):
         ({"rollout_schedule": (5, 1, 1, 3)}, "rollout_schedule"),
         ({"steps_per_epoch": 0}, "steps_per_epoch"),
         ({"env_capacity": 10}, "env_capacity"),
+        ({"rollout_elites": "some"}, "rollout_elites"),
+        ({"physics": "exact"}, "physics"),
     ],
 )
 def test_validate_names_the_field(changes, message):

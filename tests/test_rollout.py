@@ -1,3 +1,5 @@
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,20 +49,24 @@ def _setup(batch=16, obs=2, act=1):
     return model, model.init(key), sac, sac.init(key), env_buf, model_buf
 
 
-def _run(term_fn, k, batch=16):
+MODES = ["random_elite", "stratified_elite"]
+
+
+def _run(term_fn, k, batch=16, mode="random_elite"):
     model, ms, sac, ss, env_buf, model_buf = _setup(batch)
     fn = jax.jit(
         lambda eb, mb, k: branched_rollout(
             model, ms, sac, ss.policy_params, eb, mb, term_fn, jax.random.PRNGKey(2),
-            batch_size=batch, length=k,
+            batch_size=batch, length=k, mode=mode,
         )
     )  # fmt: skip
     return fn(env_buf, model_buf, jnp.int32(k))
 
 
-def test_rollout_fills_batch_times_k_without_termination():
+@pytest.mark.parametrize("mode", MODES)
+def test_rollout_fills_batch_times_k_without_termination(mode):
     never = lambda o, a, n: jnp.zeros(n.shape[:-1], bool)
-    buf, m = _run(never, 3)
+    buf, m = _run(never, 3, mode=mode)
     assert int(buf.size) == 16 * 3 and int(m.inserted) == 48 and int(m.length) == 3
     assert float(m.terminated) == 0.0
     # consecutive model steps chain: step i+1 starts where step i ended
@@ -76,10 +82,11 @@ def test_rollout_stops_at_termination():
     np.testing.assert_array_equal(np.asarray(buf.data.terminal[:16]), 1.0)
 
 
-def test_rollout_partial_termination_counts():
+@pytest.mark.parametrize("mode", MODES)
+def test_rollout_partial_termination_counts(mode):
     # terminate samples whose first next-obs coordinate is positive
     half = lambda o, a, n: n[..., 0] > 0
-    buf, m = _run(half, 4)
+    buf, m = _run(half, 4, mode=mode)
     alive_steps = np.asarray(buf.data.terminal[: int(buf.size)])
     assert int(m.inserted) == int(buf.size) < 16 * 4
     # every terminated rollout contributes exactly one terminal row
@@ -102,3 +109,27 @@ def test_changing_k_does_not_recompile():
     for k in (1, 2, 5):
         model_buf = fn(model_buf, jnp.int32(k))
     assert len(traces) == 1 and int(model_buf.size) == 16 * 8
+
+
+def test_vmapped_rollout_writes_model_buffer_in_place():
+    # Under the seed vmap, a loop predicate that differs per seed (e.g. "any rollout alive")
+    # makes the while body a select between old and new carries: all of D_model copied at
+    # every model step (2.4 GiB a step for Hopper at 4 seeds). The compiled program must not
+    # copy D_model's leaves.
+    half = lambda o, a, n: n[..., 0] > 0
+    model, ms, sac, ss, env_buf, model_buf = _setup()
+    two = lambda t: jax.tree.map(lambda x: jnp.stack([x, x]), t)
+
+    def one(ms, pp, eb, mb, key, k):
+        return branched_rollout(model, ms, sac, pp, eb, mb, half, key, batch_size=16, length=k)[0]
+
+    fn = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, None)), donate_argnums=3)
+    args = (two(ms), two(ss.policy_params), two(env_buf), two(model_buf))
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    hlo = fn.lower(*args, keys, jnp.int32(4)).compile().as_text()
+    obs_leaf = r"f32\[2,1000,2\]"  # D_model obs and next_obs: [seeds, capacity, O]
+    assert re.search(obs_leaf, hlo), "the test's shape pattern no longer matches the program"
+    assert not re.search(obs_leaf + r"\S* copy\(", hlo)
+    # and it still runs: each seed's rollouts land in its own D_model
+    out = fn(*args, keys, jnp.int32(4))
+    assert out.size.shape == (2,) and int(out.size.min()) >= 16
