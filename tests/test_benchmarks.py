@@ -108,3 +108,25 @@ def test_env_throughput_no_cpu_workaround_keeps_large_batches_in_process(monkeyp
     )
     assert [r["batch"] for r in rows] == [1, 2]
     assert all(r["xla_flags"] == "" for r in rows)
+
+
+def test_epoch_memory_reports_state_temp_and_no_buffer_copies(tmp_path):
+    bench = _load("epoch_memory")
+    out = tmp_path / "mem.json"
+    bench.main(["--preset", "point_mass", "--seeds", "1,2", "--out", str(out)])
+    one, two = json.loads(out.read_text())["rows"]
+    # the seed axis doubles every per-seed buffer (the shared step counter is a few bytes)
+    assert two["state_gib"] == pytest.approx(2 * one["state_gib"], rel=1e-3)
+    assert one["model_buffer_gib"] > 0 and one["temp_gib"] > 0
+    assert one["total_gib"] == pytest.approx(one["state_gib"] + one["temp_gib"])
+    assert one["model_buffer_copies"] == two["model_buffer_copies"] == 0
+
+
+def test_buffer_copies_counts_copies_of_capacity_sized_arrays():
+    bench = _load("epoch_memory")
+    hlo = (
+        "  %copy.1 = f32[4,6000,11]{2,1,0} copy(%x)\n"
+        "  %copy.2 = f32[4,600,11]{2,1,0} copy(%y)\n"
+        "  %add.3 = f32[4,6000,11]{2,1,0} add(%x, %x)\n"
+    )
+    assert bench.buffer_copies(hlo, 6000) == 1 and bench.buffer_copies(hlo, 7) == 0
