@@ -23,7 +23,7 @@ pack() { tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null; }
 trap pack EXIT
 nvidia-smi 2>/dev/null --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$RES/gpu.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" 2>&1 | grep -v warp
-part=${1:?usage: gpu_run.sh PART... (sac plan profile xla) | train_bg SECONDS ARGS | monitor SECONDS | "COMMAND"}
+part=${1:?usage: gpu_run.sh PART... (sac plan profile memory xla) | train_bg SECONDS ARGS | monitor SECONDS | "COMMAND"}
 shift || true
 # The background Hopper run (train_bg/monitor): a process in its own session survives the end
 # of a call while the machine stays warm, so one run can span several calls.
@@ -78,6 +78,11 @@ run_part() {
       --seeds "${SEEDS:-1,8}" --epochs 1 --set init_exploration_steps=1000 \
       --out "$RES/profile.json" 2>&1 | grep -v warp | tail -8
     ;;
+  memory)
+    # issue 7: the fused epoch's memory from the card's compiler (compile only, nothing runs)
+    timeout "${MEM_S:-200}" python3 benchmarks/epoch_memory.py --preset hopper \
+      --seeds "${SEEDS:-1,8}" --out "$RES/epoch_memory.json" 2>&1 | grep -v warp | tail -5
+    ;;
   xla)
     # issue 7: env steps/s of Hopper at the 4-seed MBPO training batch under XLA flag variants,
     # each in its own process (XLA reads the flags once); an unknown flag aborts only its own
@@ -102,11 +107,11 @@ run_part() {
       --solver 4:2 4:1 --steps 50 --repeats 2 --out "$RES/solver_ls.json" 2>&1 \
       | grep -E "^# hopper|rror"
     ;;
-  *) echo "gpu_run.sh: unknown part $1 (sac, plan, profile, xla)" ;;
+  *) echo "gpu_run.sh: unknown part $1 (sac, plan, profile, memory, xla)" ;;
   esac
 }
 case "$part" in
-  sac | plan | profile | xla)
+  sac | plan | profile | memory | xla)
     # one or more named parts in a row: gpu_run.sh sac plan
     for p in "$part" "$@"; do
       echo "## part $p"
