@@ -13,7 +13,7 @@ from typing import Any
 from brax import envs as brax_envs
 from brax.envs.base import Env
 
-from envs.base import MjxEnv, ResampleAutoReset, wrap_for_training
+from envs.base import MjxEnv, ResampleAutoReset, solver_caps, wrap_for_training
 
 # jaxlib 0.10.2's CPU runtime never completes a Hopper or HalfCheetah step above this batch (2048
 # runs, 4096 hangs with every thread idle) unless XLA_FLAGS holds this flag, which in turn slows
@@ -69,4 +69,12 @@ def _register_with_brax() -> None:
 
 _register_with_brax()
 
-__all__ = ["MjxEnv", "ResampleAutoReset", "env_class", "make", "names", "wrap_for_training"]
+__all__ = [
+    "MjxEnv",
+    "ResampleAutoReset",
+    "env_class",
+    "make",
+    "names",
+    "solver_caps",
+    "wrap_for_training",
+]

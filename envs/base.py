@@ -17,7 +17,29 @@ from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 from mujoco import mjx
 
-PHYSICS = ("faithful", "fast")
+PHYSICS = ("faithful", "fast")  # the named modes; "solver I:L" sets explicit caps
+
+
+def solver_caps(physics: str) -> tuple[int, int] | None:
+    """Validates a physics mode; returns its (Newton, line-search) caps, or None for faithful.
+
+    Modes: "faithful", "fast" (4:8), or "solver I:L" (I Newton iterations, L line-search
+    iterations, both >= 1) for settings measured against these two (benchmarks/RESULTS.md).
+
+    Raises:
+        ValueError: anything else, naming the valid forms.
+    """
+    if physics == "faithful":
+        return None
+    if physics == "fast":
+        return (4, 8)
+    name, _, caps = str(physics).partition(" ")
+    newton, _, line = caps.partition(":")
+    if name == "solver" and newton.isdigit() and line.isdigit() and min(int(newton), int(line)) > 0:
+        return int(newton), int(line)
+    raise ValueError(
+        f"unknown physics {physics!r}; valid: faithful, fast, or 'solver I:L' with I, L >= 1"
+    )
 
 
 def gymnasium_asset(filename: str) -> str:
@@ -56,12 +78,15 @@ def apply_physics(mj_model: mujoco.MjModel, physics: str) -> mujoco.MjModel:
 
     One iteration leaves the contact forces far from converged, and Euler instead of RK4 for
     Hopper changes the dynamics by ~0.3 in a step; both were rejected.
+
+    "solver I:L" caps the solver at I Newton and L line-search iterations (never above the
+    model's own); e.g. "solver 4:1" has fast's fidelity on both models and steps 1.23x faster
+    than fast on the H100 at batch 4 (benchmarks/RESULTS.md).
     """
-    if physics not in PHYSICS:
-        raise ValueError(f"unknown physics {physics!r}; valid: {', '.join(PHYSICS)}")
-    if physics == "fast":
-        mj_model.opt.iterations = min(int(mj_model.opt.iterations), 4)
-        mj_model.opt.ls_iterations = min(int(mj_model.opt.ls_iterations), 8)
+    caps = solver_caps(physics)
+    if caps is not None:
+        mj_model.opt.iterations = min(int(mj_model.opt.iterations), caps[0])
+        mj_model.opt.ls_iterations = min(int(mj_model.opt.ls_iterations), caps[1])
     return mj_model
 
 
@@ -85,12 +110,13 @@ class MjxEnv(Env):
         For probing settings cheaper than `fast`; their fidelity is not checked here (compare
         against Gymnasium as tests/test_env_parity.py does). `physics` becomes "solver I:L".
         """
+        physics = f"solver {iterations}:{ls_iterations}"
         if iterations < 1 or ls_iterations < 1:
             raise ValueError(f"solver caps must be >= 1, got {iterations}:{ls_iterations}")
         self._mj_model.opt.iterations = int(iterations)
         self._mj_model.opt.ls_iterations = int(ls_iterations)
         self._mjx_model = mjx.put_model(self._mj_model)
-        self.physics = f"solver {iterations}:{ls_iterations}"
+        self.physics = physics
         return self
 
     @property

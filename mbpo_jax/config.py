@@ -39,7 +39,7 @@ class MBPOConfig:
         total_steps: transitions per seed of the whole run (the CLI's default budget).
         eval_episodes: parallel deterministic test episodes per evaluation.
         eval_every: epochs between evaluations.
-        physics: "faithful" or "fast" MJX physics.
+        physics: MJX physics, "faithful", "fast" or "solver I:L" (`envs.base.solver_caps`).
         rollout_elites: how branched rollouts pick each sample's elite: "stratified" (every
             elite takes an equal random share of the samples, each evaluated by its own elite
             only) or "independent" (an independent uniform draw per sample, MBPO's code, which
@@ -110,8 +110,10 @@ class MBPOConfig:
 
         if self.env not in envs.names():
             raise ValueError(f"env: unknown environment {self.env!r}; valid: {envs.names()}")
-        if self.physics not in ("faithful", "fast"):
-            raise ValueError(f"physics: must be 'faithful' or 'fast', got {self.physics!r}")
+        try:
+            envs.solver_caps(self.physics)
+        except ValueError as e:
+            raise ValueError(f"physics: {e}") from None
         if self.rollout_elites not in ROLLOUT_ELITES:
             raise ValueError(
                 f"rollout_elites: must be one of {sorted(ROLLOUT_ELITES)}, got "

@@ -85,6 +85,7 @@ def test_bad_overrides(item, message):
         ({"env_capacity": 10}, "env_capacity"),
         ({"rollout_elites": "some"}, "rollout_elites"),
         ({"physics": "exact"}, "physics"),
+        ({"physics": "solver 0:2"}, "physics: unknown physics"),
     ],
 )
 def test_validate_names_the_field(changes, message):
@@ -98,3 +99,8 @@ def test_json_round_trip():
     assert back == cfg and hash(back) == hash(cfg)
     with pytest.raises(ValueError, match="unknown field"):
         MBPOConfig.from_dict({**cfg.to_dict(), "nonsense": 1})
+
+
+def test_solver_physics_validates():
+    cfg = dataclasses.replace(preset("hopper"), physics="solver 4:1").validate()
+    assert cfg.physics == "solver 4:1"

@@ -41,10 +41,12 @@ def case(request):
     return GymnasiumPair(request.param)
 
 
+@pytest.mark.parametrize("physics", ["fast", "solver 4:1"])
 @pytest.mark.parametrize("name", ["hopper", "halfcheetah"])
-def test_fast_physics_one_step_matches_gymnasium(name):
-    # `physics="fast"` (the training presets' setting) must keep the one-step fidelity
-    test_one_step_matches_gymnasium(GymnasiumPair(name, physics="fast"))
+def test_fast_physics_one_step_matches_gymnasium(name, physics):
+    # `physics="fast"` (the training presets' setting) and the cheaper line search that is its
+    # candidate replacement (RESULTS.md) must keep the one-step fidelity
+    test_one_step_matches_gymnasium(GymnasiumPair(name, physics=physics))
 
 
 def test_one_step_matches_gymnasium(case):

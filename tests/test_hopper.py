@@ -155,3 +155,19 @@ def test_set_solver_caps_the_mjx_model_and_rejects_zero():
     assert env.physics == "solver 2:3"
     with pytest.raises(ValueError, match="solver caps must be >= 1"):
         env.set_solver(0, 3)
+
+
+def test_physics_solver_mode_caps_at_the_models_own_options():
+    env = envs.make("hopper", physics="solver 4:1")
+    assert (int(env.mjx_model.opt.iterations), int(env.mjx_model.opt.ls_iterations)) == (4, 1)
+    assert env.physics == "solver 4:1"
+    # never above Gymnasium's own 100 / 50
+    env = envs.make("hopper", physics="solver 500:2")
+    assert (int(env.mjx_model.opt.iterations), int(env.mjx_model.opt.ls_iterations)) == (100, 2)
+    assert envs.solver_caps("fast") == (4, 8) and envs.solver_caps("faithful") is None
+
+
+@pytest.mark.parametrize("bad", ["exact", "solver 0:1", "solver 4", "solver a:b", "solver 4:-1"])
+def test_unknown_physics_names_the_valid_forms(bad):
+    with pytest.raises(ValueError, match=r"unknown physics .*valid: faithful, fast"):
+        envs.make("hopper", physics=bad)
