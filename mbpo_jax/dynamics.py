@@ -29,11 +29,11 @@ and the program never changes. Elites are the `num_elites` members with the lowe
 (papers/001, section II-A "Elite selection").
 
 `step` samples one transition per row; its modes (`STEP_MODES`, PETS section 5 propagation):
-"random_elite" (an independent uniform elite per row: MBPO, TS-1; all B elites evaluated on
-every row), "stratified_elite" (TS-1 with the rows split evenly over the elites by a random
+"random_elite" (an independent uniform elite per row: MBPO's code, TS-1; all B elites evaluated
+on every row), "stratified_elite" (TS-1 with the rows split evenly over the elites by a random
 permutation: same uniform elite per row, each row evaluated by its own elite only, B times
-fewer network passes; the planners' TS-1), "member" (a given member per row: TS-inf) and
-"mean" (the elites' mean, no noise).
+fewer network passes; the planners' TS-1 and MBPO's default rollouts), "member" (a given member
+per row: TS-inf) and "mean" (the elites' mean, no noise).
 """
 
 from __future__ import annotations
@@ -744,7 +744,8 @@ class DynamicsEnsemble:
               the rows are no longer independent: every elite gets exactly ceil(N / B) slots
               (stratified sampling, lower variance of the per-elite share). Each group is
               evaluated only by its own elite: one network pass per row, B times fewer than
-              "random_elite". Used by the planners' TS-1.
+              "random_elite". Used by the planners' TS-1 and, by default
+              (`MBPOConfig.rollout_elites`), MBPO's branched rollouts.
           "member": row i samples the Gaussian of member `member_idx[i]` (an index into all M
               members, in [0, M); pass `state.elites[j]` to address elites) - PETS TS-inf.
           "mean": mean over the elites of their means, no noise.
@@ -769,10 +770,6 @@ class DynamicsEnsemble:
             sample = jnp.mean(mean, axis=0)
         else:
             if mode == "stratified_elite":
-                # PETS (Chua et al. 2018, section 5) TS-1 with the elites sampled without
-                # replacement over the rows: one network pass per row instead of B, and a
-                # lower-variance (stratified) split of the rows over the elites. Rows are no
-                # longer independent, but each row's elite is still uniform over the elites.
                 mean, logvar = self._predict_stratified(state, obs, action, key_member)
             else:
                 if mode == "random_elite":

@@ -6,7 +6,7 @@ mode=..., member_idx=...) -> (next_obs, reward)` with modes "random_elite", "str
 row, which is what TS-inf needs to keep a particle on one member for the whole horizon. TS-1
 uses "stratified_elite": each row's elite is uniform as in PETS, but the rows are split evenly
 over the elites so each row is evaluated by one network instead of all B (Chua et al. 2018,
-section 5; MBPO's rollouts keep the independent "random_elite").
+section 5; MBPO's rollouts do the same by default, `MBPOConfig.rollout_elites`).
 """
 
 from __future__ import annotations
