@@ -17,8 +17,6 @@ from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 from mujoco import mjx
 
-PHYSICS = ("faithful", "fast")  # the named modes; "solver I:L" sets explicit caps
-
 
 def solver_caps(physics: str) -> tuple[int, int] | None:
     """Validates a physics mode; returns its (Newton, line-search) caps, or None for faithful.
@@ -110,13 +108,12 @@ class MjxEnv(Env):
         For probing settings cheaper than `fast`; their fidelity is not checked here (compare
         against Gymnasium as tests/test_env_parity.py does). `physics` becomes "solver I:L".
         """
-        physics = f"solver {iterations}:{ls_iterations}"
         if iterations < 1 or ls_iterations < 1:
             raise ValueError(f"solver caps must be >= 1, got {iterations}:{ls_iterations}")
         self._mj_model.opt.iterations = int(iterations)
         self._mj_model.opt.ls_iterations = int(ls_iterations)
         self._mjx_model = mjx.put_model(self._mj_model)
-        self.physics = physics
+        self.physics = f"solver {iterations}:{ls_iterations}"
         return self
 
     @property
