@@ -17,7 +17,10 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
 RES=/tmp/res
 export RES  # for command lines given as PART (the last case below)
-rm -rf "$RES" && mkdir -p "$OUT" "$RES"
+# KEEP_RES=1: a later gpu_run.sh in the same call adds to the results of an earlier one
+# (e.g. `train_bg 0 ...; KEEP_RES=1 SKIP_WHEELS=1 bash gpu_run.sh plan; ... monitor N`)
+[ -z "${KEEP_RES:-}" ] && rm -rf "$RES"
+mkdir -p "$OUT" "$RES"
 pack() { tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null; }
 # packed on exit and after every run: a call cut off at its time limit skips the trap
 trap pack EXIT
@@ -121,7 +124,7 @@ case "$part" in
   train_bg)
     # usage: gpu_run.sh train_bg SECONDS mbpo-train-args...: start the run, follow it SECONDS
     secs=$1; shift
-    rm -rf "$RUN" /tmp/hopper_run.rc
+    rm -rf "$RUN" /tmp/hopper_run.rc /tmp/hopper_train.log  # a stale log would fool the guard
     setsid nohup bash -c "python3 -m scripts.train --no-progress --out $RUN $* \
       > /tmp/hopper_train.log 2>&1; echo \$? > /tmp/hopper_run.rc" > /dev/null 2>&1 &
     # EXPECT_PHYSICS=fast: stop at once if the run's first line names other physics (a preset
