@@ -76,9 +76,10 @@ run_part() {
     done
     ;;
   profile)
-    # issue 7: the per-seed-count profile (one exploration epoch, one timed epoch per count)
-    timeout "${PROF_S:-250}" python3 benchmarks/profile_epoch.py --preset hopper \
-      --seeds "${SEEDS:-1,8}" --epochs 1 --set init_exploration_steps=1000 \
+    # issue 7: the per-seed-count profile (one exploration epoch, two timed epochs per count:
+    # the first learning epoch's fits start from scratch and run longer, see RESULTS.md)
+    timeout "${PROF_S:-300}" python3 benchmarks/profile_epoch.py --preset hopper \
+      --seeds "${SEEDS:-1,8}" --epochs 2 --set init_exploration_steps=1000 \
       --out "$RES/profile.json" 2>&1 | grep -v warp | tail -8
     ;;
   memory)

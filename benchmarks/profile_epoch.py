@@ -88,14 +88,16 @@ def floors(algo: MBPO, state) -> dict[str, float]:
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="hopper")
     p.add_argument("--seeds", default="1,4,8,16", help="comma-separated seed counts")
-    p.add_argument("--epochs", type=int, default=2, help="learning epochs timed")
+    p.add_argument(
+        "--epochs", type=int, default=2, help="learning epochs timed (2 or more: see '1st')"
+    )
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--out")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     rows = []
     for num_seeds in [int(s) for s in args.seeds.split(",")]:
         cfg = override(preset(args.preset), args.overrides)
@@ -135,16 +137,20 @@ def main() -> None:
         }
         rows.append(row)
         print(json.dumps(row), flush=True)
+        if args.out:  # as rows arrive: a capped device call keeps the seed counts it finished
+            write_results(args.out, rows, args)
         del state, fn, algo
-    cols = ["S", "epoch s", "env", "(floor)", "fit", "rollout", "(floor)", "sac", "(floor)", "GB"]
-    print("\n" + " ".join(f"{c:>8}" for c in cols))
+    # "epoch s" is the fastest timed epoch, "1st" the first learning epoch: its fits start
+    # from an untrained ensemble and run longer, so it alone overstates the epoch
+    cols = ["S", "epoch s", "1st", "env", "(floor)", "fit", "rollout", "(floor)", "sac", "(floor)"]
+    print("\n" + " ".join(f"{c:>8}" for c in [*cols, "GB"]))
     for r in rows:
         s, f = r["split_s"], r["floor_s"]
-        vals = [r["epoch_s"], s["env"], f["env"], s["model_fit"], s["rollout"], f["rollout"]]
+        vals = [r["epoch_s"], r["epoch_s_all"][0], s["env"], f["env"], s["model_fit"]]
+        vals += [s["rollout"], f["rollout"]]
         vals += [s["sac"], f["sac"], r["peak_gib"] or 0.0]
         print(f"{r['seeds']:>8} " + " ".join(f"{v:8.2f}" for v in vals))
-    if args.out:
-        write_results(args.out, rows, args)
+    return rows
 
 
 if __name__ == "__main__":

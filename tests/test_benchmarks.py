@@ -130,3 +130,17 @@ def test_buffer_copies_counts_copies_of_capacity_sized_arrays():
         "  %add.3 = f32[4,6000,11]{2,1,0} add(%x, %x)\n"
     )
     assert bench.buffer_copies(hlo, 6000) == 1 and bench.buffer_copies(hlo, 7) == 0
+
+
+def test_profile_epoch_times_several_epochs_and_writes_each_seed_count(tmp_path, capsys):
+    bench = _load("profile_epoch")
+    out = tmp_path / "prof.json"
+    args = ["--preset", "point_mass", "--seeds", "1", "--epochs", "2", "--out", str(out)]
+    rows = bench.main(args)
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row == json.loads(json.dumps(rows[0]))
+    # the reported epoch is the fastest of the timed ones, not the first (whose fit starts cold)
+    assert len(row["epoch_s_all"]) == 2 and row["epoch_s"] == min(row["epoch_s_all"])
+    assert set(row["split_s"]) == {"env", "model_fit", "rollout", "sac"}
+    assert all(v > 0 for v in [*row["split_s"].values(), *row["floor_s"].values()])
+    assert "1st" in capsys.readouterr().out
