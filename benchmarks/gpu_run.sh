@@ -44,6 +44,7 @@ monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
   cp "$RUN"/metrics.jsonl "$OUT"/ 2>/dev/null
   [ -f /tmp/hopper_run.rc ] && echo "run finished, rc $(cat /tmp/hopper_run.rc)"
   grep -E "done in|Error|error" /tmp/hopper_train.log | tail -5
+  return 0  # no match above is no failure: `train_bg 0 ... && next part` must go on
 }
 run_part() {
   case "$1" in

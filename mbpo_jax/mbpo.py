@@ -7,6 +7,12 @@ One epoch is a `lax.scan` over environment steps. Each step:
 2. act in the environment with the policy (uniform random during exploration), insert into D_env;
 3. G SAC updates on batches mixing `real_ratio` of D_env with D_model.
 
+When exploration ends on a fit boundary (the presets), the scan runs over fit intervals
+("chunks") instead, each one exploring or learning throughout, so the fit/learn decisions are
+one `lax.cond` per chunk rather than two per step (`MBPO.chunk_steps`). Both loops compute the
+same run: bitwise on the point mass (tested); on MJX envs up to float rounding, because XLA
+fuses the physics differently in the two programs (3e-6 after one Hopper epoch).
+
 Seeds: every per-seed leaf of `TrainState.seeds` has a leading [S] axis and the per-seed work is
 `vmap`ped, while the step counter is shared. Keeping the counter unbatched keeps the `lax.cond`s
 on it real branches under vmap (a batched predicate would turn them into selects that run both
@@ -272,7 +278,35 @@ class MBPO:
     def _train_epoch_jit(self):
         return jax.jit(self._train_epoch, donate_argnums=0)
 
+    @property
+    def chunk_steps(self) -> int | None:
+        """Vectorised steps between two model fits when the epoch can run them as chunks.
+
+        A chunk is `model_train_freq` transitions that either all explore or all learn, and
+        learning chunks begin with the fit (Algorithm 2 line 3). That holds when the
+        exploration phase ends on a fit boundary (`init_exploration_steps` a multiple of
+        `model_train_freq`; the config already makes `steps_per_epoch` one). Otherwise None,
+        and the epoch decides per step.
+        """
+        cfg = self.config
+        if cfg.init_exploration_steps % cfg.model_train_freq:
+            return None
+        return cfg.model_train_freq // cfg.num_envs
+
     def _train_epoch(self, state: TrainState) -> tuple[TrainState, Metrics]:
+        if self.chunk_steps is None:
+            seeds, step, per_step = self._epoch_per_step(state)
+        else:
+            seeds, step, per_step = self._epoch_chunked(state)
+        return self._epoch_metrics(state, seeds, step, *per_step)
+
+    def _epoch_per_step(self, state: TrainState):
+        """The epoch as one scan over steps, each deciding with `lax.cond`s whether to fit/learn.
+
+        On a GPU every `lax.cond` makes the host wait for the predicate, which drains the
+        launch queue; two per step cost about 1.4 ms a step on the H100 (RESULTS.md), so this
+        is only the fallback for configs whose fits do not align with the epoch's chunks.
+        """
         cfg = self.config
         vmap_seeds = functools.partial(jax.vmap, in_axes=(0, None))
 
@@ -289,9 +323,82 @@ class MBPO:
             flags = {"fit": fit_now.astype(jnp.float32), "learn": (~explore).astype(jnp.float32)}
             return (seeds, step + 1), (model_m, env_m, sac_m, flags)
 
-        (seeds, step), (model_m, env_m, sac_m, flags) = jax.lax.scan(
+        (seeds, step), per_step = jax.lax.scan(
             step_fn, (state.seeds, state.step), None, length=self.steps_per_call
         )
+        return seeds, step, per_step
+
+    def _epoch_chunked(self, state: TrainState):
+        """The epoch as a scan over fit intervals, one `lax.cond` per chunk instead of two per step.
+
+        Each chunk either explores (env steps with random actions only) or learns (fit and
+        rollouts, then env steps each followed by G SAC updates), which is the per-step
+        epoch's order exactly, with the keys split in the same sequence. Per-step metrics are
+        returned in the per-step layout ([T, ...]). Exploration chunks skip the policy's
+        forward pass, and the program holds two step loops, so it compiles for longer.
+        """
+        cfg = self.config
+        chunk = self.chunk_steps
+        num_chunks = self.steps_per_call // chunk
+
+        def explore_chunk(seeds, k):
+            del k
+            seeds, env_m = jax.lax.scan(
+                lambda s, _: self._env_phase(s, jnp.bool_(True)), seeds, None, length=chunk
+            )
+            return seeds, (model_zeros, env_m, sac_zeros)
+
+        def learn_chunk(seeds, k):
+            seeds, model_m = jax.vmap(self._model_phase, in_axes=(0, None))(seeds, k)
+
+            def step_fn(s, _):
+                s, env_m = self._env_phase(s, jnp.bool_(False))
+                s, sac_m = jax.vmap(self._sac_phase)(s)
+                return s, (env_m, sac_m)
+
+            seeds, (env_m, sac_m) = jax.lax.scan(step_fn, seeds, None, length=chunk)
+            return seeds, (model_m, env_m, sac_m)
+
+        k0 = jnp.int32(0)
+        _, (model_shape, _, sac_shape) = jax.eval_shape(learn_chunk, state.seeds, k0)
+        model_zeros, sac_zeros = (
+            jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tree)
+            for tree in (model_shape, sac_shape)
+        )
+
+        def chunk_fn(carry, _):
+            seeds, step = carry
+            transitions = step * cfg.num_envs
+            explore = transitions < cfg.init_exploration_steps
+            learned = transitions - cfg.init_exploration_steps
+            k = rollout_length(cfg.rollout_schedule, learned // cfg.steps_per_epoch)
+            seeds, (model_m, env_m, sac_m) = jax.lax.cond(
+                explore, explore_chunk, learn_chunk, seeds, k
+            )
+            learn = (~explore).astype(jnp.float32)
+            return (seeds, step + chunk), (model_m, env_m, sac_m, learn)
+
+        (seeds, step), (model_m, env_m, sac_m, learn) = jax.lax.scan(
+            chunk_fn, (state.seeds, state.step), None, length=num_chunks
+        )
+        # back to the per-step layout: a fit at each learning chunk's first step
+        steps = lambda x: x.reshape(num_chunks * chunk, *x.shape[2:])
+        first = jnp.zeros((num_chunks, chunk)).at[:, 0].set(1.0)
+        model_m = jax.tree.map(
+            lambda x: jnp.where(
+                first.reshape(*first.shape, *[1] * (x.ndim - 1)) > 0, x[:, None], 0
+            ),
+            model_m,
+        )
+        flags = {
+            "fit": steps(first * learn[:, None]),
+            "learn": steps(jnp.broadcast_to(learn[:, None], (num_chunks, chunk))),
+        }
+        per_step = (jax.tree.map(steps, model_m), jax.tree.map(steps, env_m))
+        return seeds, step, (*per_step, jax.tree.map(steps, sac_m), flags)
+
+    def _epoch_metrics(self, state, seeds, step, model_m, env_m, sac_m, flags):
+        """Epoch metrics ([S] each) from the per-step outputs ([T, S, ...]) of either loop."""
         metrics = _masked_mean(model_m, flags["fit"])
         metrics.update(_masked_mean(sac_m, flags["learn"]))
         episodes = env_m["train/episodes"].sum(0)

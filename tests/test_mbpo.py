@@ -141,3 +141,81 @@ def test_mjx_epoch_traces_with_stable_structure(name):
     for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(state), strict=True):
         assert a.shape == b.shape and a.dtype == b.dtype
     assert metrics["train/return"].shape == (2,)
+
+
+def test_chunked_epoch_equals_the_per_step_epoch(run):
+    """The fit-interval chunks (one `lax.cond` per chunk) replay the per-step epoch exactly."""
+    algo, states, metrics = run
+    assert algo.chunk_steps == 50  # the point mass fits every 50 steps, after 100 exploring
+    per_step = jax.jit(algo._epoch_per_step)
+    state = _copy(states[0])
+    for epoch in range(2):  # one exploration epoch, one learning epoch with two fits
+        seeds, step, outs = per_step(state)
+        state, m = algo._epoch_metrics(state, seeds, step, *outs)
+        for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(states[epoch + 1]), strict=True):
+            np.testing.assert_array_equal(a, b)
+        for name, v in jax.device_get(m).items():
+            np.testing.assert_allclose(v, metrics[epoch][name], rtol=1e-6, err_msg=name)
+
+
+def _conds_in_loop_bodies(jaxpr, length, found=None):
+    """For every scan of `length` iterations: the `cond`s its body runs at each iteration
+    (directly or inside calls, not inside nested loops or conds)."""
+    found = [] if found is None else found
+
+    def subjaxprs(eqn):
+        for value in eqn.params.values():
+            for v in value if isinstance(value, tuple | list) else (value,):
+                if hasattr(v, "eqns") or hasattr(v, "jaxpr"):
+                    yield getattr(v, "jaxpr", v)
+
+    def direct_conds(body):
+        n = 0
+        for eqn in body.eqns:
+            if eqn.primitive.name == "cond":
+                n += 1
+            elif eqn.primitive.name not in ("scan", "while"):
+                n += sum(direct_conds(sub) for sub in subjaxprs(eqn))
+        return n
+
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan" and eqn.params["length"] == length:
+            found.append(direct_conds(eqn.params["jaxpr"].jaxpr))
+        for sub in subjaxprs(eqn):
+            _conds_in_loop_bodies(sub, length, found)
+    return found
+
+
+def test_chunked_epoch_takes_the_fit_and_learn_decisions_once_per_chunk(run):
+    """Per step, the chunked epoch runs only the env's own auto-reset `cond`; the per-step
+    epoch adds two (fit? learn?), each a host round trip on a GPU."""
+    algo, states, _ = run
+    state = states[0]
+    env_only = jax.make_jaxpr(
+        lambda s: jax.lax.scan(lambda s, _: algo._env_phase(s, jnp.bool_(False)), s, None, 50)
+    )(state.seeds).jaxpr
+    (env_conds,) = _conds_in_loop_bodies(env_only, 50)
+    chunked = jax.make_jaxpr(algo._epoch_chunked)(state).jaxpr
+    per_step = jax.make_jaxpr(algo._epoch_per_step)(state).jaxpr
+    # the chunk loop (2 chunks of 50 steps) decides once per chunk ...
+    assert _conds_in_loop_bodies(chunked, 2) == [1]
+    # ... and its two step loops (explore and learn branches) run the env's conds alone
+    assert _conds_in_loop_bodies(chunked, 50) == [env_conds, env_conds]
+    assert _conds_in_loop_bodies(per_step, 100) == [env_conds + 2]
+
+
+def test_exploration_off_the_fit_grid_decides_per_step():
+    """120 exploration steps and fits every 50: the fits fall mid-chunk (at 120 and 170), so
+    the epoch keeps the per-step decisions and still fits on schedule."""
+    import dataclasses
+
+    cfg = dataclasses.replace(preset("point_mass"), init_exploration_steps=120).validate()
+    algo = MBPO(cfg)
+    assert algo.chunk_steps is None
+    state = algo.init(seeds=1)
+    fits = []
+    for _ in range(2):
+        state, m = algo.train_epoch(state)
+        fits.append(float(m["model/fits"][0]))
+    assert fits == [0.0, 2.0]
+    assert int(state.seeds.model_buffer.size[0]) > 0
