@@ -9,7 +9,8 @@ One epoch is a `lax.scan` over environment steps. Each step:
 
 When exploration ends on a fit boundary (the presets), the scan runs over fit intervals
 ("chunks") instead, each one exploring or learning throughout, so the fit/learn decisions are
-one `lax.cond` per chunk rather than two per step (`MBPO.chunk_steps`). Both loops compute the
+two `lax.cond`s per chunk (fit? explore or learn?) rather than two per step
+(`MBPO.chunk_steps`). Both loops compute the
 same run: bitwise on the point mass (tested); on MJX envs up to float rounding, because XLA
 fuses the physics differently in the two programs (3e-6 after one Hopper epoch).
 
@@ -329,7 +330,7 @@ class MBPO:
         return seeds, step, per_step
 
     def _epoch_chunked(self, state: TrainState):
-        """The epoch as a scan over fit intervals, one `lax.cond` per chunk instead of two per step.
+        """The epoch as a scan over fit intervals: two `lax.cond`s per chunk, not two per step.
 
         Each chunk either explores (env steps with random actions only) or learns (fit and
         rollouts, then env steps each followed by G SAC updates), which is the per-step
@@ -341,30 +342,32 @@ class MBPO:
         chunk = self.chunk_steps
         num_chunks = self.steps_per_call // chunk
 
-        def explore_chunk(seeds, k):
-            del k
-            seeds, env_m = jax.lax.scan(
-                lambda s, _: self._env_phase(s, jnp.bool_(True)), seeds, None, length=chunk
-            )
-            return seeds, (model_zeros, env_m, sac_zeros)
-
-        def learn_chunk(seeds, k):
-            seeds, model_m = jax.vmap(self._model_phase, in_axes=(0, None))(seeds, k)
-
+        # D_model and the ensemble are read-only between fits, so the step loops get them as
+        # operands and do not return them: a branch that returned D_model would make XLA copy it
+        def run_steps(phase, light, fixed):
             def step_fn(s, _):
-                s, env_m = self._env_phase(s, jnp.bool_(False))
-                s, sac_m = jax.vmap(self._sac_phase)(s)
-                return s, (env_m, sac_m)
+                s, m = phase(s.replace(**fixed))
+                return s.replace(model_buffer=None, model=None), m
 
-            seeds, (env_m, sac_m) = jax.lax.scan(step_fn, seeds, None, length=chunk)
-            return seeds, (model_m, env_m, sac_m)
+            return jax.lax.scan(step_fn, light, None, length=chunk)
 
-        k0 = jnp.int32(0)
-        _, (model_shape, _, sac_shape) = jax.eval_shape(learn_chunk, state.seeds, k0)
-        model_zeros, sac_zeros = (
-            jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tree)
-            for tree in (model_shape, sac_shape)
+        def explore_steps(light, fixed):
+            light, env_m = run_steps(lambda s: self._env_phase(s, jnp.bool_(True)), light, fixed)
+            return light, (env_m, sac_zeros)
+
+        def learn_step(s):
+            s, env_m = self._env_phase(s, jnp.bool_(False))
+            s, sac_m = jax.vmap(self._sac_phase)(s)
+            return s, (env_m, sac_m)
+
+        def learn_steps(light, fixed):
+            return run_steps(learn_step, light, fixed)
+
+        _, (_, sac_shape) = jax.eval_shape(
+            lambda s: jax.lax.scan(lambda s, _: learn_step(s), s, None, length=1), state.seeds
         )
+        sac_zeros = jax.tree.map(lambda x: jnp.zeros((chunk, *x.shape[1:]), x.dtype), sac_shape)
+        model_phase = functools.partial(jax.vmap, in_axes=(0, None))(self._model_phase)
 
         def chunk_fn(carry, _):
             seeds, step = carry
@@ -372,11 +375,13 @@ class MBPO:
             explore = transitions < cfg.init_exploration_steps
             learned = transitions - cfg.init_exploration_steps
             k = rollout_length(cfg.rollout_schedule, learned // cfg.steps_per_epoch)
-            seeds, (model_m, env_m, sac_m) = jax.lax.cond(
-                explore, explore_chunk, learn_chunk, seeds, k
-            )
+            # learning chunks start on a fit (Algorithm 2 line 3), as the per-step loop does
+            seeds, model_m = _cond(~explore, model_phase, seeds, k)
+            fixed = {"model_buffer": seeds.model_buffer, "model": seeds.model}
+            light = seeds.replace(model_buffer=None, model=None)
+            light, (env_m, sac_m) = jax.lax.cond(explore, explore_steps, learn_steps, light, fixed)
             learn = (~explore).astype(jnp.float32)
-            return (seeds, step + chunk), (model_m, env_m, sac_m, learn)
+            return (light.replace(**fixed), step + chunk), (model_m, env_m, sac_m, learn)
 
         (seeds, step), (model_m, env_m, sac_m, learn) = jax.lax.scan(
             chunk_fn, (state.seeds, state.step), None, length=num_chunks

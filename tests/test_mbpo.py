@@ -144,7 +144,7 @@ def test_mjx_epoch_traces_with_stable_structure(name):
 
 
 def test_chunked_epoch_equals_the_per_step_epoch(run):
-    """The fit-interval chunks (one `lax.cond` per chunk) replay the per-step epoch exactly."""
+    """The fit-interval chunks (two `lax.cond`s per chunk) replay the per-step epoch exactly."""
     algo, states, metrics = run
     assert algo.chunk_steps == 50  # the point mass fits every 50 steps, after 100 exploring
     per_step = jax.jit(algo._epoch_per_step)
@@ -197,8 +197,8 @@ def test_chunked_epoch_takes_the_fit_and_learn_decisions_once_per_chunk(run):
     (env_conds,) = _conds_in_loop_bodies(env_only, 50)
     chunked = jax.make_jaxpr(algo._epoch_chunked)(state).jaxpr
     per_step = jax.make_jaxpr(algo._epoch_per_step)(state).jaxpr
-    # the chunk loop (2 chunks of 50 steps) decides once per chunk ...
-    assert _conds_in_loop_bodies(chunked, 2) == [1]
+    # the chunk loop (2 chunks of 50 steps) decides once per chunk: fit? explore or learn?
+    assert _conds_in_loop_bodies(chunked, 2) == [2]
     # ... and its two step loops (explore and learn branches) run the env's conds alone
     assert _conds_in_loop_bodies(chunked, 50) == [env_conds, env_conds]
     assert _conds_in_loop_bodies(per_step, 100) == [env_conds + 2]
