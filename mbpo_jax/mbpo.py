@@ -10,9 +10,9 @@ One epoch is a `lax.scan` over environment steps. Each step:
 When exploration ends on a fit boundary (the presets), the scan runs over fit intervals
 ("chunks") instead, each one exploring or learning throughout, so the fit/learn decisions are
 two `lax.cond`s per chunk (fit? explore or learn?) rather than two per step
-(`MBPO.chunk_steps`). Both loops compute the
-same run: bitwise on the point mass (tested); on MJX envs up to float rounding, because XLA
-fuses the physics differently in the two programs (3e-6 after one Hopper epoch).
+(`MBPO.chunk_steps`). Both loops compute the same run: bitwise on the point mass (tested); on
+MJX envs up to float rounding, because XLA fuses the physics differently in the two programs
+(3e-6 after one Hopper epoch).
 
 Seeds: every per-seed leaf of `TrainState.seeds` has a leading [S] axis and the per-seed work is
 `vmap`ped, while the step counter is shared. Keeping the counter unbatched keeps the `lax.cond`s
@@ -305,8 +305,9 @@ class MBPO:
         """The epoch as one scan over steps, each deciding with `lax.cond`s whether to fit/learn.
 
         On a GPU every `lax.cond` makes the host wait for the predicate, which drains the
-        launch queue; two per step cost about 1.4 ms a step on the H100 (RESULTS.md), so this
-        is only the fallback for configs whose fits do not align with the epoch's chunks.
+        launch queue; the H100's exploration epochs ran 1.4 ms a step above their env work
+        (RESULTS.md), so this is only the fallback for configs whose fits do not align with
+        the epoch's chunks.
         """
         cfg = self.config
         vmap_seeds = functools.partial(jax.vmap, in_axes=(0, None))
