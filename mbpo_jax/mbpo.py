@@ -335,9 +335,9 @@ class MBPO:
 
         Each chunk either explores (env steps with random actions only) or learns (fit and
         rollouts, then env steps each followed by G SAC updates), which is the per-step
-        epoch's order exactly, with the keys split in the same sequence. Per-step metrics are
-        returned in the per-step layout ([T, ...]). Exploration chunks skip the policy's
-        forward pass, and the program holds two step loops, so it compiles for longer.
+        epoch's order exactly, with the keys split in the same sequence. Env and SAC metrics
+        are returned per step ([T, ...]), the model's per chunk. Exploration chunks skip the
+        policy's forward pass, and the program holds two step loops, so it compiles for longer.
         """
         cfg = self.config
         chunk = self.chunk_steps
@@ -387,24 +387,19 @@ class MBPO:
         (seeds, step), (model_m, env_m, sac_m, learn) = jax.lax.scan(
             chunk_fn, (state.seeds, state.step), None, length=num_chunks
         )
-        # back to the per-step layout: a fit at each learning chunk's first step
+        # env and SAC metrics back to the per-step layout [T, ...]; the model's stay per chunk
+        # ([C, ...], one fit per learning chunk), which is all their masked mean needs
         steps = lambda x: x.reshape(num_chunks * chunk, *x.shape[2:])
-        first = jnp.zeros((num_chunks, chunk)).at[:, 0].set(1.0)
-        model_m = jax.tree.map(
-            lambda x: jnp.where(
-                first.reshape(*first.shape, *[1] * (x.ndim - 1)) > 0, x[:, None], 0
-            ),
-            model_m,
-        )
-        flags = {
-            "fit": steps(first * learn[:, None]),
-            "learn": steps(jnp.broadcast_to(learn[:, None], (num_chunks, chunk))),
-        }
-        per_step = (jax.tree.map(steps, model_m), jax.tree.map(steps, env_m))
-        return seeds, step, (*per_step, jax.tree.map(steps, sac_m), flags)
+        flags = {"fit": learn, "learn": jnp.repeat(learn, chunk)}
+        per_step = (jax.tree.map(steps, env_m), jax.tree.map(steps, sac_m))
+        return seeds, step, (model_m, *per_step, flags)
 
     def _epoch_metrics(self, state, seeds, step, model_m, env_m, sac_m, flags):
-        """Epoch metrics ([S] each) from the per-step outputs ([T, S, ...]) of either loop."""
+        """Epoch metrics ([S] each) from either loop's outputs.
+
+        env_m and sac_m are per step ([T, S, ...]) with `flags["learn"]` [T]; model_m has one
+        row per possible fit ([T, ...] or [C, ...]) matching `flags["fit"]`.
+        """
         metrics = _masked_mean(model_m, flags["fit"])
         metrics.update(_masked_mean(sac_m, flags["learn"]))
         episodes = env_m["train/episodes"].sum(0)
@@ -542,7 +537,7 @@ def _cond(pred: jax.Array, fn, seeds: SeedState, *args):
 
 
 def _masked_mean(metrics: Metrics, mask: jax.Array) -> Metrics:
-    """Mean over the scanned steps [T, S] where mask [T] is set; NaN where it never was."""
+    """Mean over the leading (scanned) axis [T, S] where mask [T] is set; NaN where it never was."""
     n = mask.sum()
     return {
         k: jnp.where(n > 0, jnp.einsum("t,t...->...", mask, v) / jnp.maximum(n, 1), jnp.nan)
