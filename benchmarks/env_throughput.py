@@ -155,23 +155,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for name in args.envs:
         for physics in variants:
             try:
-                if physics.startswith("solver "):
-                    it, ls = (int(x) for x in physics.split()[1].split(":"))
-                    env = envs.make(name).set_solver(it, ls)
-                else:
-                    env = envs.make(name, physics=physics)
+                env = envs.make(name, physics=physics)
             except Exception as e:  # a missing / broken env must not stop the benchmark
                 print(f"# skipping {name} ({physics}): {type(e).__name__}: {e}")
                 break
             for batch in args.batch_sizes:
                 r = measure(env, batch, args.steps, args.repeats)
                 row = {"env": name, "physics": physics, "batch": batch, "steps": args.steps, **r}
+                row["newton_loop"] = getattr(env, "newton_loop", None)
                 row["xla_flags"] = _xla_flags()
                 rows.append(row)
                 if args.out:  # after every row, so a run stopped by a time cap keeps its rows
                     write_results(args.out, rows, args)
                 print(
-                    f"# {name:18s} {physics:8s} batch {batch:5d}: {r['steps_per_s']:12.0f} "
+                    f"# {name:18s} {physics:14s} batch {batch:5d}: {r['steps_per_s']:12.0f} "
                     f"steps/s (compile {r['compile_s']:.1f} s)",
                     flush=True,
                 )

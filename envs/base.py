@@ -7,8 +7,9 @@ Brax's wrappers and `brax.training` agents unchanged.
 
 from __future__ import annotations
 
+import contextlib
 import os
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -17,27 +18,64 @@ from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 from mujoco import mjx
 
+from envs import solver_loop
 
-def solver_caps(physics: str) -> tuple[int, int] | None:
-    """Validates a physics mode; returns its (Newton, line-search) caps, or None for faithful.
+
+class Physics(NamedTuple):
+    """A parsed physics mode (`parse_physics`).
+
+    Attributes:
+        newton: Newton iteration cap, or None to keep the model's own options (faithful).
+        line_search: line-search iteration cap, or None (faithful).
+        loop: how the Newton iterations run: "while" (MJX's `while_loop`), "fixed" (a
+            static-length scan with the same result, `envs.solver_loop`) or "auto" (fixed on
+            a GPU, while elsewhere; `solver_loop.resolve`).
+    """
+
+    newton: int | None
+    line_search: int | None
+    loop: str
+
+
+def parse_physics(physics: str) -> Physics:
+    """Validates a physics mode and returns its solver caps and Newton loop.
 
     Modes: "faithful", "fast" (4:8), or "solver I:L" (I Newton iterations, L line-search
-    iterations, both >= 1) for settings measured against these two (benchmarks/RESULTS.md).
+    iterations, both >= 1) for settings measured against these two (benchmarks/RESULTS.md),
+    each optionally followed by the Newton loop: "while", "fixed" or "auto". The default is
+    "while" for faithful (up to 100 iterations, usually far fewer) and "auto" for the capped
+    modes: their fixed loop does at most a few iterations more than the while loop and saves a
+    host round trip per iteration on a GPU. The loop never changes the result.
 
     Raises:
         ValueError: anything else, naming the valid forms.
     """
-    if physics == "faithful":
-        return None
-    if physics == "fast":
-        return (4, 8)
-    name, _, caps = str(physics).partition(" ")
-    newton, _, line = caps.partition(":")
-    if name == "solver" and newton.isdigit() and line.isdigit() and min(int(newton), int(line)) > 0:
-        return int(newton), int(line)
+    words = str(physics).split()
+    loop = None
+    if len(words) > 1 and words[-1] in solver_loop.LOOPS:
+        loop = words.pop()
+    if words == ["faithful"]:
+        return Physics(None, None, loop or "while")
+    if words == ["fast"]:
+        return Physics(4, 8, loop or "auto")
+    if len(words) == 2 and words[0] == "solver":
+        newton, _, line = words[1].partition(":")
+        if newton.isdigit() and line.isdigit() and min(int(newton), int(line)) > 0:
+            return Physics(int(newton), int(line), loop or "auto")
     raise ValueError(
-        f"unknown physics {physics!r}; valid: faithful, fast, or 'solver I:L' with I, L >= 1"
+        f"unknown physics {physics!r}; valid: faithful, fast, or 'solver I:L' with I, L >= 1, "
+        f"each optionally followed by a Newton loop ({', '.join(solver_loop.LOOPS)})"
     )
+
+
+def solver_caps(physics: str) -> tuple[int, int] | None:
+    """The (Newton, line-search) caps of a physics mode, or None for faithful.
+
+    Raises:
+        ValueError: an unknown mode (`parse_physics`).
+    """
+    p = parse_physics(physics)
+    return None if p.newton is None else (p.newton, p.line_search)
 
 
 def gymnasium_asset(filename: str) -> str:
@@ -99,22 +137,32 @@ class MjxEnv(Env):
         self._mj_model = apply_physics(mj_model, physics)
         self._mjx_model = mjx.put_model(self._mj_model)
         self._frame_skip = int(frame_skip)
+        self._newton_loop = parse_physics(physics).loop
         self.physics = physics
 
     # --- Brax Env interface -------------------------------------------------------------
-    def set_solver(self, iterations: int, ls_iterations: int) -> MjxEnv:
+    def set_solver(self, iterations: int, ls_iterations: int, loop: str = "auto") -> MjxEnv:
         """Caps the Newton solver at `iterations` / `ls_iterations` (in place; returns self).
 
         For probing settings cheaper than `fast`; their fidelity is not checked here (compare
-        against Gymnasium as tests/test_env_parity.py does). `physics` becomes "solver I:L".
+        against Gymnasium as tests/test_env_parity.py does). `physics` becomes "solver I:L"
+        followed by `loop` unless it is the default ("auto", `parse_physics`).
         """
         if iterations < 1 or ls_iterations < 1:
             raise ValueError(f"solver caps must be >= 1, got {iterations}:{ls_iterations}")
+        solver_loop.resolve(loop)  # validates
         self._mj_model.opt.iterations = int(iterations)
         self._mj_model.opt.ls_iterations = int(ls_iterations)
         self._mjx_model = mjx.put_model(self._mj_model)
-        self.physics = f"solver {iterations}:{ls_iterations}"
+        self._newton_loop = loop
+        suffix = "" if loop == "auto" else f" {loop}"
+        self.physics = f"solver {iterations}:{ls_iterations}{suffix}"
         return self
+
+    @property
+    def newton_loop(self) -> str:
+        """How the Newton iterations run on this backend: "while" or "fixed" (`parse_physics`)."""
+        return solver_loop.resolve(self._newton_loop)
 
     @property
     def observation_size(self) -> int:
@@ -156,7 +204,8 @@ class MjxEnv(Env):
         """Physics state with the given generalised positions and velocities."""
         data = mjx.make_data(self._mjx_model)
         data = data.replace(qpos=qpos, qvel=qvel)
-        return mjx.forward(self._mjx_model, data)
+        with self._solver_context():
+            return mjx.forward(self._mjx_model, data)
 
     def _physics_step(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
         """Advances `frame_skip` physics steps holding the control fixed."""
@@ -165,8 +214,15 @@ class MjxEnv(Env):
         def body(d, _):
             return mjx.step(self._mjx_model, d), None
 
-        data, _ = jax.lax.scan(body, data, None, length=self._frame_skip)
+        with self._solver_context():
+            data, _ = jax.lax.scan(body, data, None, length=self._frame_skip)
         return data
+
+    def _solver_context(self) -> contextlib.AbstractContextManager:
+        """The Newton loop of this env's physics mode, for the MJX calls traced inside it."""
+        if self.newton_loop == "fixed":
+            return solver_loop.fixed_newton_loop(int(self._mj_model.opt.iterations))
+        return contextlib.nullcontext()
 
     # --- observation-space functions for models and planners --------------------------------
     def reward_fn(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
