@@ -27,9 +27,8 @@ class Physics(NamedTuple):
     Attributes:
         newton: Newton iteration cap, or None to keep the model's own options (faithful).
         line_search: line-search iteration cap, or None (faithful).
-        loop: how the Newton iterations run: "while" (MJX's `while_loop`), "fixed" (a
-            static-length scan with the same result, `envs.solver_loop`) or "auto" (fixed on
-            a GPU, while elsewhere; `solver_loop.resolve`).
+        loop: how the Newton iterations run: "while" (MJX's `while_loop`, the default) or
+            "fixed" (a static-length scan with the same result, `envs.solver_loop`).
     """
 
     newton: int | None
@@ -42,10 +41,8 @@ def parse_physics(physics: str) -> Physics:
 
     Modes: "faithful", "fast" (4:8), or "solver I:L" (I Newton iterations, L line-search
     iterations, both >= 1) for settings measured against these two (benchmarks/RESULTS.md),
-    each optionally followed by the Newton loop: "while", "fixed" or "auto". The default is
-    "while" for faithful (up to 100 iterations, usually far fewer) and "auto" for the capped
-    modes: their fixed loop does at most a few iterations more than the while loop and saves a
-    host round trip per iteration on a GPU. The loop never changes the result.
+    each optionally followed by the Newton loop, "while" (the default) or "fixed". The loop
+    never changes the result; "fixed" was slower on the H100 and the CPU (`envs.solver_loop`).
 
     Raises:
         ValueError: anything else, naming the valid forms.
@@ -57,11 +54,11 @@ def parse_physics(physics: str) -> Physics:
     if words == ["faithful"]:
         return Physics(None, None, loop or "while")
     if words == ["fast"]:
-        return Physics(4, 8, loop or "auto")
+        return Physics(4, 8, loop or "while")
     if len(words) == 2 and words[0] == "solver":
         newton, _, line = words[1].partition(":")
         if newton.isdigit() and line.isdigit() and min(int(newton), int(line)) > 0:
-            return Physics(int(newton), int(line), loop or "auto")
+            return Physics(int(newton), int(line), loop or "while")
     raise ValueError(
         f"unknown physics {physics!r}; valid: faithful, fast, or 'solver I:L' with I, L >= 1, "
         f"each optionally followed by a Newton loop ({', '.join(solver_loop.LOOPS)})"
@@ -141,28 +138,29 @@ class MjxEnv(Env):
         self.physics = physics
 
     # --- Brax Env interface -------------------------------------------------------------
-    def set_solver(self, iterations: int, ls_iterations: int, loop: str = "auto") -> MjxEnv:
+    def set_solver(self, iterations: int, ls_iterations: int, loop: str = "while") -> MjxEnv:
         """Caps the Newton solver at `iterations` / `ls_iterations` (in place; returns self).
 
         For probing settings cheaper than `fast`; their fidelity is not checked here (compare
         against Gymnasium as tests/test_env_parity.py does). `physics` becomes "solver I:L"
-        followed by `loop` unless it is the default ("auto", `parse_physics`).
+        followed by `loop` unless it is the default ("while", `parse_physics`).
         """
         if iterations < 1 or ls_iterations < 1:
             raise ValueError(f"solver caps must be >= 1, got {iterations}:{ls_iterations}")
-        solver_loop.resolve(loop)  # validates
+        if loop not in solver_loop.LOOPS:
+            raise ValueError(f"unknown Newton loop {loop!r}; valid: {', '.join(solver_loop.LOOPS)}")
         self._mj_model.opt.iterations = int(iterations)
         self._mj_model.opt.ls_iterations = int(ls_iterations)
         self._mjx_model = mjx.put_model(self._mj_model)
         self._newton_loop = loop
-        suffix = "" if loop == "auto" else f" {loop}"
+        suffix = "" if loop == "while" else f" {loop}"
         self.physics = f"solver {iterations}:{ls_iterations}{suffix}"
         return self
 
     @property
     def newton_loop(self) -> str:
-        """How the Newton iterations run on this backend: "while" or "fixed" (`parse_physics`)."""
-        return solver_loop.resolve(self._newton_loop)
+        """How the Newton iterations run: "while" or "fixed" (`parse_physics`)."""
+        return self._newton_loop
 
     @property
     def observation_size(self) -> int:

@@ -4,8 +4,14 @@
 condition mixes the iteration cap with convergence tests. XLA cannot count the trips of such a
 loop, so on a GPU each iteration copies its predicate back to the host and waits for it: a host
 round trip per Newton iteration, per forward pass (Hopper's RK4 makes 16 forward passes per
-environment step). At the small batches of MBPO's environment (4 seeds x 1 env) the step is
-bound by that latency, not by arithmetic (benchmarks/RESULTS.md, "Environment throughput").
+environment step). This module tests whether those round trips bound the small-batch step.
+
+They do not. On an H100 at batch 4 the fixed loop steps Hopper at 302 env steps/s against
+the while loop's 423, and HalfCheetah at 822 against 994; the CPU shows the same order
+(benchmarks/RESULTS.md, "Optimisation attempts"). The while loop stops when the whole batch has
+converged, often before the 4-iteration cap of `fast`, and the iterations it saves cost more
+than its round trips. So every physics mode keeps MJX's while loop by default, and "fixed"
+stays selectable (`envs.base.parse_physics`) to repeat the measurement.
 
 `fixed_newton_loop(n)` swaps that one loop, while MJX is traced, for a `lax.scan` of `n` steps
 that applies the body only while MJX's own condition holds and keeps the carry otherwise.
@@ -27,23 +33,7 @@ import jax
 import jax.numpy as jnp
 from mujoco.mjx._src import solver as _mjx_solver
 
-LOOPS = ("while", "fixed", "auto")
-
-
-def resolve(loop: str, backend: str | None = None) -> str:
-    """The loop that `loop` stands for on `backend` (default: JAX's default backend).
-
-    "auto" is "fixed" on a GPU, where the while loop's host round trips bound the small-batch
-    step, and "while" elsewhere: on a CPU the round trip is free and the while loop's early
-    exit (Newton often converges before its cap) makes it the faster one (benchmarks/RESULTS.md,
-    "Optimisation attempts").
-    """
-    if loop not in LOOPS:
-        raise ValueError(f"unknown Newton loop {loop!r}; valid: {', '.join(LOOPS)}")
-    if loop != "auto":
-        return loop
-    return "fixed" if (backend or jax.default_backend()) == "gpu" else "while"
-
+LOOPS = ("while", "fixed")
 
 _state = threading.local()
 

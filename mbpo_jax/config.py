@@ -97,6 +97,11 @@ class MBPOConfig:
         return self.env_capacity or self.total_steps
 
     @property
+    def updates_per_step(self) -> int:
+        """SAC updates per vectorised step: G for each of its num_envs transitions."""
+        return self.num_sac_updates * self.num_envs
+
+    @property
     def sac_real_batch(self) -> int:
         return round(self.sac.batch_size * self.real_ratio)
 

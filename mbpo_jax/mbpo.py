@@ -241,9 +241,13 @@ class MBPO:
         return seeds, metrics
 
     def sac_batches(self, s: SeedState, key: jax.Array) -> Transition:
-        """G batches [G, B, ...], each `real_ratio` from D_env and the rest from D_model."""
+        """Mixed real/model SAC batches [G * num_envs, B, ...] for one vectorised step.
+
+        Each batch is `real_ratio` from D_env and the rest from D_model. G updates per
+        transition (Algorithm 2 line 10), and one vectorised step adds num_envs transitions.
+        """
         cfg = self.config
-        g, b, n_real = cfg.num_sac_updates, cfg.sac.batch_size, cfg.sac_real_batch
+        g, b, n_real = cfg.updates_per_step, cfg.sac.batch_size, cfg.sac_real_batch
         key_real, key_model = jax.random.split(key)
         real = replay.sample(s.env_buffer, key_real, g * n_real)
         fake = replay.sample(s.model_buffer, key_model, g * (b - n_real))
@@ -257,7 +261,7 @@ class MBPO:
         )
 
     def _sac_phase(self, s: SeedState) -> tuple[SeedState, Metrics]:
-        """Algorithm 2 lines 10-12: G SAC updates on mixed real/model batches."""
+        """Algorithm 2 lines 10-12: G SAC updates per transition on mixed real/model batches."""
         key, key_batch, key_update = jax.random.split(s.key, 3)
         batches = self.sac_batches(s, key_batch)
         sac_state, sac_metrics = self.sac.update_many(s.sac, batches, key_update)

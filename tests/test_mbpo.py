@@ -4,6 +4,8 @@ One 2-seed run of 8 epochs is shared by the tests, so the epoch compiles once fo
 for the single-seed comparison.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -57,6 +59,22 @@ def test_buffer_sizes_and_schedule(run):
     assert cfg.model_capacity == 256 * 3 * 2
     sizes = [int(s.seeds.model_buffer.size[0]) for s in states]
     assert sizes[:5] == [0, 0, 512, 1536, 1536]
+
+
+def test_sac_updates_are_per_transition_whatever_num_envs(run):
+    """G updates per transition: 2 envs per seed take half the vectorised steps and twice the
+    updates per step, so an epoch makes the same number of updates as with 1 env."""
+    algo, states, _ = run
+    cfg = algo.config
+    np.testing.assert_array_equal(states[2].seeds.sac.step, [100 * cfg.num_sac_updates] * 2)
+    two = MBPO(dataclasses.replace(cfg, num_envs=2).validate())
+    assert two.config.updates_per_step == 2 * cfg.num_sac_updates and two.chunk_steps == 25
+    state = two.init(seeds=[0])
+    for _ in range(2):  # one exploration epoch, one learning epoch
+        state, metrics = two.train_epoch(state)
+    assert int(state.step) == 100 and int(state.seeds.env_buffer.size[0]) == 200
+    assert int(state.seeds.sac.step[0]) == 100 * cfg.num_sac_updates
+    assert float(metrics["model/fits"][0]) == 2 and np.isfinite(metrics["sac/critic_loss"][0])
 
 
 def test_real_model_mix_in_sac_batches(run):

@@ -82,9 +82,9 @@ def test_context_is_restored_and_other_loops_are_untouched():
     [
         ("faithful", Physics(None, None, "while")),
         ("faithful fixed", Physics(None, None, "fixed")),
-        ("fast", Physics(4, 8, "auto")),
+        ("fast", Physics(4, 8, "while")),
         ("fast while", Physics(4, 8, "while")),
-        ("solver 4:1", Physics(4, 1, "auto")),
+        ("solver 4:1", Physics(4, 1, "while")),
         ("solver 4:1 fixed", Physics(4, 1, "fixed")),
     ],
 )
@@ -95,16 +95,8 @@ def test_parse_physics(mode, parsed):
 
 @pytest.mark.parametrize("bad", ["fast fast", "while", "fast loop", "solver 4:1 while fixed"])
 def test_parse_physics_rejects_bad_loops(bad):
-    with pytest.raises(ValueError, match=r"unknown physics .*Newton loop \(while, fixed, auto\)"):
+    with pytest.raises(ValueError, match=r"unknown physics .*Newton loop \(while, fixed\)"):
         parse_physics(bad)
-
-
-def test_auto_is_fixed_on_gpu_only():
-    assert solver_loop.resolve("auto", "gpu") == "fixed"
-    assert solver_loop.resolve("auto", "cpu") == "while"
-    assert solver_loop.resolve("while", "gpu") == "while"
-    with pytest.raises(ValueError, match="unknown Newton loop 'fast'"):
-        solver_loop.resolve("fast")
 
 
 def test_set_solver_names_its_loop():
@@ -113,6 +105,7 @@ def test_set_solver_names_its_loop():
     assert env.set_solver(4, 1).physics == "solver 4:1"
     assert env.set_solver(4, 1, loop="fixed").physics == "solver 4:1 fixed"
     assert env.newton_loop == "fixed"
+    assert envs.make("hopper", physics="fast").newton_loop == "while"
     with pytest.raises(ValueError, match="unknown Newton loop"):
         env.set_solver(4, 1, loop="for")
 
