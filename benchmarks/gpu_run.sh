@@ -79,13 +79,14 @@ run_part() {
   profile)
     # issue 7: the per-seed-count profile (one exploration epoch, two timed epochs per count:
     # the first learning epoch's fits start from scratch and run longer, see RESULTS.md)
-    timeout "${PROF_S:-300}" python3 benchmarks/profile_epoch.py --preset hopper \
+    # PRESET: another MBPO preset (e.g. hopper-vec)
+    timeout "${PROF_S:-300}" python3 benchmarks/profile_epoch.py --preset "${PRESET:-hopper}" \
       --seeds "${SEEDS:-1,8}" --epochs 2 --set init_exploration_steps=1000 \
       --out "$RES/profile.json" 2>&1 | grep -v warp | tail -8
     ;;
   memory)
     # issue 7: the fused epoch's memory from the card's compiler (compile only, nothing runs)
-    timeout "${MEM_S:-200}" python3 benchmarks/epoch_memory.py --preset hopper \
+    timeout "${MEM_S:-200}" python3 benchmarks/epoch_memory.py --preset "${PRESET:-hopper}" \
       --seeds "${SEEDS:-1,8}" --out "$RES/epoch_memory.json" 2>&1 | grep -v warp | tail -5
     ;;
   xla)

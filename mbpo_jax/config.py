@@ -267,6 +267,14 @@ def _hopper() -> MBPOConfig:
     )
 
 
+def _hopper_vec() -> MBPOConfig:
+    # MBPO Hopper with each seed's 1000 transitions per epoch from 10 environments in 100
+    # vectorised steps, each followed by 10 x G = 200 SAC updates (still G per transition), for
+    # the same 4 fits and rollouts per epoch. On the GPU the small-batch env step costs about the
+    # same at 4 or 40 environments, so the epoch's env time drops by about 10x (issue 7).
+    return dataclasses.replace(_hopper(), num_envs=10)
+
+
 def _halfcheetah(env: str) -> MBPOConfig:
     # MBPO HalfCheetah: k = 1 throughout, G = 40, target entropy -3, 400 epochs; "fast"
     # physics as for Hopper.
@@ -325,6 +333,7 @@ def _point_mass() -> MBPOConfig:
 
 PRESETS = {
     "hopper": _hopper,
+    "hopper-vec": _hopper_vec,
     "halfcheetah": lambda: _halfcheetah("halfcheetah"),
     "halfcheetah_flip": lambda: _halfcheetah("halfcheetah_flip"),
     "ohob_cube": lambda: dataclasses.replace(

@@ -29,6 +29,7 @@ def test_hopper_preset_is_mbpo_defaults():
     "name, physics",
     [
         ("hopper", "fast"),
+        ("hopper-vec", "fast"),
         ("halfcheetah", "fast"),
         ("halfcheetah_flip", "fast"),
         ("ohob_cube", "faithful"),
@@ -39,6 +40,14 @@ def test_preset_physics(name, physics):
     # The paper presets train on "fast" physics (same one-step fidelity, see test_envs); a
     # preset silently left on "faithful" costs 3x the GPU epoch time.
     assert preset(name).physics == physics
+
+
+def test_hopper_vec_differs_from_hopper_only_in_num_envs():
+    vec, one = preset("hopper-vec").validate(), preset("hopper")
+    assert vec == dataclasses.replace(one, num_envs=10)
+    # the same work per epoch: transitions, fits, and G updates per transition
+    assert vec.steps_per_epoch == 1000 and vec.fits_per_epoch == 4
+    assert vec.updates_per_step * (vec.steps_per_epoch // vec.num_envs) == 20 * 1000
 
 
 def test_unknown_preset_lists_valid():
