@@ -134,7 +134,6 @@ class MjxEnv(Env):
         self._mj_model = apply_physics(mj_model, physics)
         self._mjx_model = mjx.put_model(self._mj_model)
         self._frame_skip = int(frame_skip)
-        self._newton_loop = parse_physics(physics).loop
         self.physics = physics
 
     # --- Brax Env interface -------------------------------------------------------------
@@ -152,7 +151,6 @@ class MjxEnv(Env):
         self._mj_model.opt.iterations = int(iterations)
         self._mj_model.opt.ls_iterations = int(ls_iterations)
         self._mjx_model = mjx.put_model(self._mj_model)
-        self._newton_loop = loop
         suffix = "" if loop == "while" else f" {loop}"
         self.physics = f"solver {iterations}:{ls_iterations}{suffix}"
         return self
@@ -160,7 +158,7 @@ class MjxEnv(Env):
     @property
     def newton_loop(self) -> str:
         """How the Newton iterations run: "while" or "fixed" (`parse_physics`)."""
-        return self._newton_loop
+        return parse_physics(self.physics).loop
 
     @property
     def observation_size(self) -> int:

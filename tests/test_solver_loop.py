@@ -32,14 +32,14 @@ def _primitives(jaxpr, out=None) -> list[str]:
 # --- bounded_while ------------------------------------------------------------------------
 
 
-def _halve_until_small(x):
-    """A loop whose trip count depends on the data: halve x while it is above 1."""
+def _halving_loop():
+    """(cond, body) of a loop whose trip count depends on the data: halve x while x > 1."""
     return (lambda v: v[0] > 1.0), (lambda v: (v[0] / 2.0, v[1] + 1))
 
 
 def test_bounded_while_equals_while_loop_per_element_under_vmap():
     xs = jnp.array([0.5, 3.0, 10.0, 100.0])  # 0, 2, 4, 7 halvings
-    cond, body = _halve_until_small(None)
+    cond, body = _halving_loop()
     ref = jax.vmap(lambda x: jax.lax.while_loop(cond, body, (x, 0)))(xs)
     got = jax.jit(jax.vmap(lambda x: solver_loop.bounded_while(cond, body, (x, 0), 7)))(xs)
     np.testing.assert_array_equal(np.asarray(got[1]), [0, 2, 4, 7])
@@ -52,7 +52,7 @@ def test_bounded_while_equals_while_loop_per_element_under_vmap():
 
 
 def test_bounded_while_stops_at_its_cap_and_rejects_zero():
-    cond, body = _halve_until_small(None)
+    cond, body = _halving_loop()
     v, n = solver_loop.bounded_while(cond, body, (jnp.float32(100.0), 0), 3)
     assert int(n) == 3 and float(v) == pytest.approx(12.5)  # the cap, not convergence
     with pytest.raises(ValueError, match="max_iter >= 1"):
@@ -62,7 +62,7 @@ def test_bounded_while_stops_at_its_cap_and_rejects_zero():
 
 
 def test_context_is_restored_and_other_loops_are_untouched():
-    cond, body = _halve_until_small(None)
+    cond, body = _halving_loop()
     with solver_loop.fixed_newton_loop(4):
         with solver_loop.fixed_newton_loop(2):
             assert solver_loop._state.max_iter == 2
