@@ -271,7 +271,8 @@ def _hopper_vec() -> MBPOConfig:
     # MBPO Hopper with each seed's 1000 transitions per epoch from 10 environments in 100
     # vectorised steps, each followed by 10 x G = 200 SAC updates (still G per transition), for
     # the same 4 fits and rollouts per epoch. On the GPU the small-batch env step costs about the
-    # same at 4 or 40 environments, so the epoch's env time drops by about 10x (issue 7).
+    # same at 4 or 40 environments, so the epoch's env time should drop by about 10x (issue 7;
+    # predicted, not yet measured on the card; benchmarks/RESULTS.md, "Still to run").
     return dataclasses.replace(_hopper(), num_envs=10)
 
 
