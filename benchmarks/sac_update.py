@@ -9,7 +9,8 @@ excluded (one warm-up call); the median over `--repeats` calls is reported.
 Implementations, all the same math (tanh-Gaussian policy, twin critics with the minimum in the
 target, entropy-regularised target, learned temperature, Adam, Polyak):
 
-* `project`: `mbpo_jax.sac.SAC.update_many`.
+* `project`: `mbpo_jax.sac.SAC.update_many` (`SACConfig.passes="grouped"`, the default).
+* `project_fused`: the same with `passes="fused"` (one policy pass, one 6-member critic pass).
 * `floor`: written here with plain jnp matmuls and optax, no abstraction and no fusion tricks:
   lists of (W, b) per network, two separate critics, one backward pass through the sum of the
   three losses, one Adam.
@@ -26,6 +27,8 @@ target, entropy-regularised target, learned temperature, Adam, Polyak):
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import statistics
 import time
 from collections.abc import Callable
@@ -54,8 +57,8 @@ def make_batches(key, g: int, b: int, obs: int, act: int) -> Transition:
 
 
 # --- project ----------------------------------------------------------------------------------
-def project_impl(cfg: SACConfig, obs: int, act: int):
-    sac = SAC(cfg, obs, act)
+def project_impl(cfg: SACConfig, obs: int, act: int, passes: str = "grouped"):
+    sac = SAC(dataclasses.replace(cfg, passes=passes), obs, act)
     return sac.init, sac.update_many
 
 
@@ -182,7 +185,12 @@ def brax_impl(cfg: SACConfig, obs: int, act: int):
     return init, update_many
 
 
-IMPLS: dict[str, Callable] = {"project": project_impl, "floor": floor_impl, "brax": brax_impl}
+IMPLS: dict[str, Callable] = {
+    "project": project_impl,
+    "project_fused": functools.partial(project_impl, passes="fused"),
+    "floor": floor_impl,
+    "brax": brax_impl,
+}
 
 
 def time_impl(name, cfg, obs, act, seeds, updates, repeats) -> dict:
@@ -237,7 +245,7 @@ def main(argv=None):
         for name in a.impls:
             r = time_impl(name, cfg, a.obs, a.act, seeds, a.updates, a.repeats)
             rows.append(r)
-            print(f"  {name:8s} seeds={seeds}: {r['us_per_update']:9.1f} us/update", flush=True)
+            print(f"  {name:13s} seeds={seeds}: {r['us_per_update']:9.1f} us/update", flush=True)
 
     dev = jax.devices()[0]
     header = (
@@ -246,12 +254,12 @@ def main(argv=None):
         f"{dev.platform} {getattr(dev, 'device_kind', '')}"
     )
     print("\n" + header)
-    print(f"{'impl':8s} {'seeds':>5s} {'us/update':>10s} {'us/seed-upd':>11s} {'vs floor':>9s}")
+    print(f"{'impl':13s} {'seeds':>5s} {'us/update':>10s} {'us/seed-upd':>11s} {'vs floor':>9s}")
     for r in rows:
         floor = next((x for x in rows if x["impl"] == "floor" and x["seeds"] == r["seeds"]), None)
         rel = f"{r['us_per_update'] / floor['us_per_update']:.2f}x" if floor else "-"
         print(
-            f"{r['impl']:8s} {r['seeds']:5d} {r['us_per_update']:10.1f} "
+            f"{r['impl']:13s} {r['seeds']:5d} {r['us_per_update']:10.1f} "
             f"{r['us_per_seed_update']:11.1f} {rel:>9s}"
         )
     if a.out:

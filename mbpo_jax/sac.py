@@ -13,10 +13,14 @@ One update is one fused program (MBPO spends most of its time here):
   sum of the losses; `stop_gradient` keeps each loss's gradient on its own parameters, so the
   joint gradient equals the three separate gradients (Brax runs three backward passes and
   re-runs the policy for each loss);
-* the twin critics are one 2-member batched MLP (one matmul per layer for both), evaluated three
-  times, grouped by which gradient is needed so no backward work is wasted; the target pass
-  has no backward at all. (A single 6-member pass was tried and measured 1.8x slower on CPU:
-  a stacked parameter array's backward computes the weight gradients of all members.)
+* the twin critics are one 2-member batched MLP (one matmul per layer for both). How the
+  networks are evaluated is `SACConfig.passes`, the same losses and gradients either way:
+  "grouped" runs three twin-critic passes, grouped by which gradient is needed so no backward
+  work is wasted, and two policy passes; the target pass has no backward at all (fewest FLOPs:
+  a single 6-member pass was measured 1.8x slower on CPU, since a stacked parameter array's
+  backward computes the weight gradients of all members). "fused" runs one policy pass over
+  [obs; next_obs] and one 6-member critic pass, half the kernels for about 1.5x the FLOPs, for
+  accelerators where an update of this size costs its kernel launches, not its arithmetic.
 * one Adam over the joint parameter tree {policy, q, log_alpha}, then Polyak averaging.
 
 References (equation numbers of Haarnoja et al. 2018b, arXiv:1812.05905, unless noted):
@@ -42,6 +46,7 @@ from mbpo_jax.networks import TanhGaussianPolicy, TwinQ, tanh_gaussian_sample
 from mbpo_jax.types import PRNGKey, Transition
 
 Params = Any
+PASSES = ("grouped", "fused")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,11 +64,17 @@ class SACConfig:
         log_std_min: lower bound of the policy's pre-tanh log-std.
         log_std_max: upper bound of the policy's pre-tanh log-std.
         reward_scale: multiplies the reward in the critic target.
+        passes: how the networks are evaluated in one update (the same losses and gradients
+            either way): "grouped" (two policy passes and three 2-member critic passes, none
+            computing a gradient it does not need: the fewest FLOPs, best on a CPU) or "fused"
+            (one policy pass over [obs; next_obs] and one 6-member critic pass: half the
+            kernels, for accelerators where an update of this size is launch-bound).
     """
 
     # structure
     hidden_sizes: tuple[int, ...] = (256, 256)
     batch_size: int = 256
+    passes: str = "grouped"
     # numbers
     learning_rate: float = 3e-4
     discount: float = 0.99
@@ -82,6 +93,8 @@ class SACConfig:
             raise ValueError(f"hidden_sizes must be positive, got {self.hidden_sizes}")
         if self.batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+        if self.passes not in PASSES:
+            raise ValueError(f"passes must be one of {PASSES}, got {self.passes!r}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
         if not 0 <= self.discount <= 1:
@@ -235,23 +248,11 @@ class SAC:
         sg = jax.lax.stop_gradient
         b = batch.reward.shape[0]
         alpha = jnp.exp(trainable["log_alpha"])
-
-        # Policy at s (gradient to the actor) and at s' (target only, no gradient). Separate
-        # calls: a joint [obs; next_obs] pass would back-propagate through B extra rows.
         noise = jax.random.normal(key, (2 * b, self.action_size))
-        mean, log_std = self.policy.apply({"params": trainable["policy"]}, batch.obs)
-        a_pi, logp_pi = tanh_gaussian_sample(mean, log_std, noise[:b])
-        mean_n, log_std_n = self.policy.apply({"params": sg(trainable["policy"])}, batch.next_obs)
-        a_next, logp_next = sg(tanh_gaussian_sample(mean_n, log_std_n, noise[b:]))
-
-        # Each twin pair is one batched (2-member) MLP. Three pairs, grouped by what needs a
-        # gradient so that no backward work is wasted: online at (s, a) [grad to q], online at
-        # (s, a~) [grad to the action only], target at (s', a') [no grad].
-        critic = self.critic()
-        q = trainable["q"]
-        q_data = critic.apply({"params": q}, batch.obs, batch.action)  # [2, B]
-        q_pi = critic.apply({"params": sg(q)}, batch.obs, a_pi)
-        q_targ = critic.apply({"params": sg(target_q_params)}, batch.next_obs, a_next)
+        passes = self._fused_passes if c.passes == "fused" else self._grouped_passes
+        logp_pi, logp_next, q_data, q_pi, q_targ = passes(
+            trainable["policy"], trainable["q"], target_q_params, batch, noise
+        )
 
         # Eq. 3 and Eq. 5: soft target with the minimum of the target critics.
         v_next = jnp.min(q_targ, axis=0) - sg(alpha) * logp_next
@@ -271,6 +272,54 @@ class SAC:
             "q_mean": jnp.mean(sg(q_data)),
         }
         return critic_loss + actor_loss + alpha_loss, metrics
+
+    def _grouped_passes(self, policy_params, q, target_q, batch: Transition, noise):
+        """The networks' outputs for `losses`, each pass computing only the gradient it needs.
+
+        Returns:
+            (logp_pi [B], logp_next [B], q_data [2, B], q_pi [2, B], q_targ [2, B]); the
+            gradient reaches the policy through logp_pi and q_pi's action, and q only through
+            q_data.
+        """
+        sg = jax.lax.stop_gradient
+        b = batch.reward.shape[0]
+        # Policy at s (gradient to the actor) and at s' (target only, no gradient). Separate
+        # calls: a joint [obs; next_obs] pass would back-propagate through B extra rows.
+        mean, log_std = self.policy.apply({"params": policy_params}, batch.obs)
+        a_pi, logp_pi = tanh_gaussian_sample(mean, log_std, noise[:b])
+        mean_n, log_std_n = self.policy.apply({"params": sg(policy_params)}, batch.next_obs)
+        a_next, logp_next = sg(tanh_gaussian_sample(mean_n, log_std_n, noise[b:]))
+        # Each twin pair is one batched (2-member) MLP. Three pairs, grouped by what needs a
+        # gradient so that no backward work is wasted: online at (s, a) [grad to q], online at
+        # (s, a~) [grad to the action only], target at (s', a') [no grad].
+        critic = self.critic()
+        q_data = critic.apply({"params": q}, batch.obs, batch.action)
+        q_pi = critic.apply({"params": sg(q)}, batch.obs, a_pi)
+        q_targ = critic.apply({"params": sg(target_q)}, batch.next_obs, a_next)
+        return logp_pi, logp_next, q_data, q_pi, q_targ
+
+    def _fused_passes(self, policy_params, q, target_q, batch: Transition, noise):
+        """`_grouped_passes` as one policy pass and one 6-member critic pass (same outputs).
+
+        The backward pass then also runs through rows and members whose gradient is zero (the
+        s' half of the policy batch, the four stop-gradient critic members): about 1.5x the
+        FLOPs, in half the kernels.
+        """
+        sg = jax.lax.stop_gradient
+        b = batch.reward.shape[0]
+        obs2 = jnp.concatenate([batch.obs, batch.next_obs], axis=0)  # [2B, O]
+        mean, log_std = self.policy.apply({"params": policy_params}, obs2)
+        a2, logp2 = tanh_gaussian_sample(mean, log_std, noise)
+        a_pi, logp_pi = a2[:b], logp2[:b]
+        a_next, logp_next = sg(a2[b:]), sg(logp2[b:])
+        # members [q_1, q_2 | sg q_1, sg q_2 | targ_1, targ_2], inputs (s, a) | (s, a~) | (s', a')
+        params = jax.tree.map(
+            lambda p, t: jnp.concatenate([p, sg(p), sg(t)], axis=0), q, target_q
+        )
+        obs6 = jnp.repeat(jnp.stack([batch.obs, batch.obs, batch.next_obs]), 2, axis=0)
+        act6 = jnp.repeat(jnp.stack([batch.action, a_pi, a_next]), 2, axis=0)
+        q6 = self.critic(6).apply({"params": params}, obs6, act6, per_member=True)  # [6, B]
+        return logp_pi, logp_next, q6[0:2], q6[2:4], q6[4:6]
 
     def update(
         self, state: SACState, batch: Transition, key: PRNGKey

@@ -33,6 +33,7 @@ SAC0 = _sac()
 INIT = jax.jit(SAC0.init)
 UPDATE = jax.jit(SAC0.update)
 LOSSES = jax.jit(SAC0.losses)
+SAC0_FUSED = _sac(dataclasses.replace(CFG, passes="fused"))
 
 
 def _trainable(state):
@@ -65,13 +66,21 @@ def _np_sample(mean, log_std, noise):
     return np.tanh(u), logp.sum(-1)
 
 
-def test_losses_match_hand_computation():
+PASSES = pytest.mark.parametrize("passes", ["grouped", "fused"])
+
+
+def _losses_fn(passes):
+    return LOSSES if passes == "grouped" else jax.jit(SAC0_FUSED.losses)
+
+
+@PASSES
+def test_losses_match_hand_computation(passes):
     state = INIT(jax.random.PRNGKey(0))
     # make targets differ from the critics so the test sees which is used where
     target = jax.tree.map(lambda x: x + 0.1, state.q_params)
     batch = _batch(jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(2)
-    _, m = LOSSES(_trainable(state), target, batch, key)
+    _, m = _losses_fn(passes)(_trainable(state), target, batch, key)
 
     b = jax.tree.map(lambda x: np.asarray(x, np.float64), batch)
     noise = np.asarray(jax.random.normal(key, (2 * B, ACT)), np.float64)
@@ -95,9 +104,14 @@ def test_losses_match_hand_computation():
     np.testing.assert_allclose(m["alpha"], alpha, rtol=1e-6)
 
 
-def test_fused_gradient_equals_separate_gradients():
-    """The joint backward pass must give each group exactly its own loss's gradient."""
-    sac = SAC0
+@PASSES
+def test_fused_gradient_equals_separate_gradients(passes):
+    """The joint backward pass must give each group exactly its own loss's gradient.
+
+    With passes="fused" the stop-gradient critic members and the s' rows of the policy pass
+    share the backward pass with those that need it; they must still contribute nothing.
+    """
+    sac = SAC0 if passes == "grouped" else SAC0_FUSED
     state = INIT(jax.random.PRNGKey(0))
     target = jax.tree.map(lambda x: x + 0.1, state.q_params)
     batch = _batch(jax.random.PRNGKey(1))
@@ -207,6 +221,20 @@ def test_update_many_equals_sequential_updates():
     assert int(many.step) == g
 
 
+def test_fused_passes_train_like_grouped_passes():
+    """Three updates of a two-layer SAC: the same parameters whichever way the passes run."""
+    cfg = dataclasses.replace(CFG, hidden_sizes=(8, 8))
+    batches = jax.vmap(lambda k: _batch(k, b=16, obs=3, act=2))(
+        jax.random.split(jax.random.PRNGKey(1), 3)
+    )
+    states = []
+    for passes in ("grouped", "fused"):
+        sac = SAC(dataclasses.replace(cfg, passes=passes), 3, 2)
+        state = sac.init(jax.random.PRNGKey(0))
+        states.append(jax.jit(sac.update_many)(state, batches, jax.random.PRNGKey(5))[0])
+    chex.assert_trees_all_close(states[0], states[1], atol=1e-5)
+
+
 def test_act_shapes_bounds_and_determinism():
     sac = _sac(obs=3, act=2)
     state = jax.jit(sac.init)(jax.random.PRNGKey(0))
@@ -246,6 +274,7 @@ def test_vmap_over_seeds():
         ("init_alpha", -1.0),
         ("log_std_min", 3.0),
         ("reward_scale", 0.0),
+        ("passes", "joint"),
     ],
 )
 def test_config_validate_names_field(field, value):
