@@ -313,9 +313,7 @@ class SAC:
         a_pi, logp_pi = a2[:b], logp2[:b]
         a_next, logp_next = sg(a2[b:]), sg(logp2[b:])
         # members [q_1, q_2 | sg q_1, sg q_2 | targ_1, targ_2], inputs (s, a) | (s, a~) | (s', a')
-        params = jax.tree.map(
-            lambda p, t: jnp.concatenate([p, sg(p), sg(t)], axis=0), q, target_q
-        )
+        params = jax.tree.map(lambda p, t: jnp.concatenate([p, sg(p), sg(t)], axis=0), q, target_q)
         obs6 = jnp.repeat(jnp.stack([batch.obs, batch.obs, batch.next_obs]), 2, axis=0)
         act6 = jnp.repeat(jnp.stack([batch.action, a_pi, a_next]), 2, axis=0)
         q6 = self.critic(6).apply({"params": params}, obs6, act6, per_member=True)  # [6, B]
