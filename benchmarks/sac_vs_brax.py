@@ -47,6 +47,7 @@ def run_project(a, env) -> dict:
         tau=a.tau,
         reward_scale=a.reward_scale,
         target_entropy=a.target_entropy_scale * env.action_size,
+        passes=a.passes,
     )
     cfg = SACAgentConfig(
         num_envs=a.num_envs,
@@ -155,6 +156,7 @@ def main(argv=None):
     p.add_argument("--tau", type=float, default=0.005)
     p.add_argument("--reward-scale", type=float, default=1.0)
     p.add_argument("--target-entropy-scale", type=float, default=-0.5, help="x |A| (brax: -0.5)")
+    p.add_argument("--passes", default="grouped", help="the project's SACConfig.passes")
     p.add_argument("--eval-episodes", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", choices=["project", "brax"], default=None)

@@ -112,6 +112,11 @@ class EnsembleConfig:
         holdout_ratio: fraction of the data held out for early stopping and elites (MBPO: 0.2).
         improvement_threshold: minimum relative holdout-MSE improvement (MBPO: 0.01).
         logvar_bound_penalty: weight of sum(max_logvar) - sum(min_logvar) (PETS: 0.01).
+        steps_per_trip: minibatch steps per trip of `fit`'s minibatch `while_loop`, as a
+            fixed-length inner scan whose steps past the epoch's end change nothing. A GPU reads
+            a while loop's predicate back to the host on every trip, so more steps per trip
+            mean fewer round trips, at the price of up to steps_per_trip - 1 idle steps an
+            epoch (structure; the result is the same for every value).
     """
 
     num_members: int = 7
@@ -130,6 +135,7 @@ class EnsembleConfig:
     holdout_ratio: float = 0.2
     improvement_threshold: float = 0.01
     logvar_bound_penalty: float = 0.01
+    steps_per_trip: int = 8
 
     def validate(self) -> None:
         """Raises ValueError naming the first invalid field."""
@@ -149,6 +155,8 @@ class EnsembleConfig:
             )
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.steps_per_trip < 1:
+            raise ValueError(f"steps_per_trip must be >= 1, got {self.steps_per_trip}")
         if self.max_epochs < 1:
             raise ValueError(f"max_epochs must be >= 1, got {self.max_epochs}")
         if self.max_holdout < 0:
@@ -462,7 +470,8 @@ class DynamicsEnsemble:
         2. Input and target normalisers refit on the training split.
         3. Epochs: each member draws its own permutation of the training rows (of its
            bootstrap resample if `bootstrap`), minibatches of `batch_size` rows (the last one
-           partial, masked) -> one Adam step per minibatch for all members at once.
+           partial, masked) -> one Adam step per minibatch for all members at once, taken
+           `steps_per_trip` at a time.
         4. After each epoch, holdout MSE per member (normalised targets, all T dims). A member
            whose MSE improved by more than `improvement_threshold` relative to its best keeps a
            snapshot; after `patience` epochs without such an improvement it stops training.
@@ -472,7 +481,8 @@ class DynamicsEnsemble:
         5. Each member is restored to its snapshot; elites = argsort(holdout MSE)[:B].
 
         The loops are `lax.while_loop`s over traced trip counts (epochs, ceil(n_train /
-        batch_size) minibatches): compute scales with the current size. Only the per-epoch
+        batch_size / steps_per_trip) trips of minibatches): compute scales with the current
+        size. Only the per-epoch
         permutation is a sort over the full capacity (M * C log C, negligible next to the
         network passes).
 
@@ -538,24 +548,36 @@ class DynamicsEnsemble:
             u = jnp.where(train_valid[None, :], u, 2.0)
             order = jnp.argsort(u, axis=1)
             idx = jnp.take_along_axis(pool, order, axis=1)
-            # Padding so the last (partial) minibatch slice never clamps.
-            return jnp.pad(idx, ((0, 0), (0, bs)))
+            # Padding so that no minibatch slice (the last, partial one and the idle ones of
+            # the last trip) ever clamps.
+            return jnp.pad(idx, ((0, 0), (0, spt * bs)))
+
+        spt = c.steps_per_trip
+        n_trips = (n_batches + spt - 1) // spt
 
         def run_epoch(params, opt_state, active, k):
             idx = epoch_indices(k)
 
-            def cond(carry):
-                return carry[0] < n_batches
-
-            def body(carry):
-                b, params, opt_state, loss_sum = carry
+            def step(carry, b):
+                params, opt_state, loss_sum = carry
                 start = b * bs
                 bidx = jax.lax.dynamic_slice_in_dim(idx, start, bs, axis=1)  # [M, bs]
                 w = ((start + jnp.arange(bs)) < n_train).astype(jnp.float32)
+                real = b < n_batches  # steps past the epoch's last minibatch change nothing
                 params, opt_state, loss = self.sgd_step(
-                    params, opt_state, active, xn[bidx], yn[bidx], w
+                    params, opt_state, active & real, xn[bidx], yn[bidx], w
                 )
-                return b + 1, params, opt_state, loss_sum + loss
+                return (params, opt_state, loss_sum + jnp.where(real, loss, 0.0)), None
+
+            def cond(carry):
+                return carry[0] < n_trips
+
+            def body(carry):
+                t, params, opt_state, loss_sum = carry
+                (params, opt_state, loss_sum), _ = jax.lax.scan(
+                    step, (params, opt_state, loss_sum), t * spt + jnp.arange(spt)
+                )
+                return t + 1, params, opt_state, loss_sum
 
             init = (jnp.int32(0), params, opt_state, jnp.zeros((m_count,), jnp.float32))
             _, params, opt_state, loss_sum = jax.lax.while_loop(cond, body, init)

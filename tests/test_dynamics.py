@@ -6,6 +6,7 @@ probabilistic model (module fixture) serves several tests and a tiny config the 
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -129,6 +130,7 @@ def test_config_defaults_and_validate():
         "holdout_ratio": {"holdout_ratio": 1.0},
         "activation": {"activation": "swishy"},
         "patience": {"patience": 0},
+        "steps_per_trip": {"steps_per_trip": 0},
     }
     for field, kw in bad.items():
         with pytest.raises(ValueError, match=field):
@@ -281,6 +283,20 @@ def test_fit_deterministic_for_key():
         np.array_equal(x, y)
         for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(c.params), strict=True)
     )
+
+
+def test_steps_per_trip_changes_nothing_but_the_loop():
+    """Minibatch steps taken 1, 3 or 8 per while trip (idle steps at an epoch's end): one fit."""
+    t = _tiny()
+    buf = _tiny_buffer(200)  # 160 train rows: 10 minibatches of 16 (2 or 6 idle at 3 or 8)
+    state = _jit(t["model"], "init")(jax.random.PRNGKey(0))
+    ref, ref_m = t["fit"](state, buf, jax.random.key(7))
+    for spt in (1, 3):
+        model = DynamicsEnsemble(dataclasses.replace(TINY_CFG, steps_per_trip=spt), 2, 1)
+        got, m = jax.jit(model.fit)(state, buf, jax.random.key(7))
+        chex.assert_trees_all_close(got, ref, atol=1e-6)
+        np.testing.assert_allclose(m["train_loss_per_member"], ref_m["train_loss_per_member"], 1e-6)
+        assert int(m["epochs"]) == int(ref_m["epochs"])
 
 
 def test_jit_and_non_jit_agree():
