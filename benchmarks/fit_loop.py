@@ -1,0 +1,115 @@
+"""The dynamics fit's minibatch loop: time per minibatch step against `steps_per_trip`.
+
+`DynamicsEnsemble.fit` runs its minibatches in a `lax.while_loop` whose trip count depends on
+the data size. On a GPU every trip reads the loop predicate back to the host, which drains the
+launch queue; `EnsembleConfig.steps_per_trip` takes that many minibatch steps per trip (a
+fixed-length inner scan, idle steps masked). This benchmark fits the MBPO Hopper ensemble (7
+members of 4x200, batch 256, inputs 11 + 3, targets 11 + 1) on random data of each --rows
+size for exactly --epochs epochs (early stopping off), for each --steps-per-trip value and
+--seeds seeds vmapped, and reports milliseconds per minibatch step (one step of all members
+of all seeds). Compilation is excluded (one warm-up call); median of --repeats calls.
+
+    python benchmarks/fit_loop.py --rows 20000 100000 --steps-per-trip 1 8 --seeds 1 4
+    python benchmarks/fit_loop.py --rows 2000 --epochs 2 --steps-per-trip 1 8   # CPU check
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from mbpo_jax import replay
+from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
+from mbpo_jax.logger import write_results
+from mbpo_jax.types import Transition
+
+OBS, ACT = 11, 3
+
+
+def _buffer(key, rows: int) -> replay.ReplayBuffer:
+    k = jax.random.split(key, 4)
+    data = Transition(
+        obs=jax.random.normal(k[0], (rows, OBS)),
+        action=jax.random.uniform(k[1], (rows, ACT), minval=-1, maxval=1),
+        reward=jax.random.normal(k[2], (rows,)),
+        next_obs=jax.random.normal(k[3], (rows, OBS)),
+        terminal=jnp.zeros((rows,)),
+    )
+    example = jax.tree.map(lambda x: x[0], data)
+    return replay.insert(replay.init(example, rows), data)
+
+
+def time_fit(rows: int, spt: int, seeds: int, epochs: int, repeats: int) -> dict:
+    # patience above the epoch cap: every member trains exactly `epochs` epochs
+    cfg = dataclasses.replace(
+        EnsembleConfig(), max_epochs=epochs, patience=epochs + 1, steps_per_trip=spt
+    )
+    model = DynamicsEnsemble(cfg, OBS, ACT)
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    states = jax.jit(jax.vmap(model.init))(keys)
+    bufs = jax.jit(jax.vmap(lambda k: _buffer(k, rows)))(keys)
+    fit = jax.jit(jax.vmap(model.fit))
+    t0 = time.perf_counter()
+    _, m = jax.block_until_ready(fit(states, bufs, keys))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fit(states, bufs, keys))
+        times.append(time.perf_counter() - t0)
+    n_train = int(m["num_train"][0])
+    steps = epochs * -(-n_train // cfg.batch_size)
+    s = statistics.median(times)
+    return {
+        "rows": rows,
+        "steps_per_trip": spt,
+        "seeds": seeds,
+        "epochs": int(m["epochs"][0]),
+        "minibatch_steps": steps,
+        "fit_s": s,
+        "ms_per_step": 1e3 * s / steps,
+        "compile_s": compile_s,
+        "times_s": times,
+    }
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--rows", type=int, nargs="+", default=[20_000, 100_000])
+    p.add_argument("--steps-per-trip", type=int, nargs="+", default=[1, 8])
+    p.add_argument("--seeds", type=int, nargs="+", default=[1])
+    p.add_argument("--epochs", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    dev = jax.devices()[0]
+    print(
+        f"fit of 7 x 4x200, batch 256, {a.epochs} epochs; {dev.platform} "
+        f"{getattr(dev, 'device_kind', '')}"
+    )
+    print(
+        f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'steps':>6s} {'fit s':>7s} "
+        f"{'ms/step':>8s}"
+    )
+    rows = []
+    for n in a.rows:
+        for seeds in a.seeds:
+            for spt in a.steps_per_trip:
+                r = time_fit(n, spt, seeds, a.epochs, a.repeats)
+                rows.append(r)
+                print(
+                    f"{n:8d} {seeds:5d} {spt:10d} {r['minibatch_steps']:6d} {r['fit_s']:7.3f} "
+                    f"{r['ms_per_step']:8.3f}",
+                    flush=True,
+                )
+                if a.out:
+                    write_results(a.out, rows, a)
+
+
+if __name__ == "__main__":
+    main()
