@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import re
 import statistics
 import time
 from collections.abc import Callable
@@ -193,6 +194,54 @@ IMPLS: dict[str, Callable] = {
 }
 
 
+_NOT_KERNELS = {
+    "parameter",
+    "constant",
+    "get-tuple-element",
+    "tuple",
+    "bitcast",
+    "while",
+    "conditional",
+    "call",
+    "after-all",
+    "partition-id",
+    "replica-id",
+}
+
+
+def kernel_count(compiled_text: str) -> int:
+    """Operations that launch work in an optimised HLO module (a proxy for GPU kernels).
+
+    Counts the instructions of every computation that is not itself the body of a fusion or a
+    reducer, leaving out those that launch nothing (parameters, tuples, bitcasts, control
+    flow). On a GPU each counted instruction is one kernel or library call.
+    """
+    called = set(re.findall(r"(?:calls|to_apply)=%?([\w.\-]+)", compiled_text))
+    count, current = 0, None
+    for line in compiled_text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if head:
+            current = head.group(1)
+            continue
+        if line.startswith("}"):
+            current = None
+            continue
+        op = re.search(r"= \S+ ([a-z][\w\-]*)\(", line)
+        if current and current not in called and op and op.group(1) not in _NOT_KERNELS:
+            count += 1
+    return count
+
+
+def kernels_per_update(name, cfg, obs, act) -> int:
+    """`kernel_count` of one update: update_many over one batch (XLA inlines the 1-trip loop)."""
+    init, update_many = IMPLS[name](cfg, obs, act)
+    key = jax.random.PRNGKey(0)
+    batches = make_batches(key, 1, cfg.batch_size, obs, act)
+    fn = jax.jit(lambda s, b, k: update_many(s, b, k)[0])
+    state = jax.eval_shape(init, key)
+    return kernel_count(fn.lower(state, batches, key).compile().as_text())
+
+
 def time_impl(name, cfg, obs, act, seeds, updates, repeats) -> dict:
     init, update_many = IMPLS[name](cfg, obs, act)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
@@ -236,14 +285,22 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
     p.add_argument("--impls", nargs="+", default=list(IMPLS), choices=list(IMPLS))
+    p.add_argument(
+        "--kernels", action="store_true", help="also count each update's kernels (compile only)"
+    )
     p.add_argument("--out", type=str, default=None)
     a = p.parse_args(argv)
     cfg = SACConfig(hidden_sizes=tuple(a.hidden), batch_size=a.batch)
 
-    rows = []
+    rows, kernels = [], {}
+    if a.kernels:
+        for name in a.impls:
+            kernels[name] = kernels_per_update(name, cfg, a.obs, a.act)
+            print(f"  {name:13s} kernels per update: {kernels[name]}", flush=True)
     for seeds in a.seeds:
         for name in a.impls:
             r = time_impl(name, cfg, a.obs, a.act, seeds, a.updates, a.repeats)
+            r["kernels_per_update"] = kernels.get(name)
             rows.append(r)
             print(f"  {name:13s} seeds={seeds}: {r['us_per_update']:9.1f} us/update", flush=True)
 
