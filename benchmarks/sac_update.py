@@ -11,6 +11,8 @@ target, entropy-regularised target, learned temperature, Adam, Polyak):
 
 * `project`: `mbpo_jax.sac.SAC.update_many` (`SACConfig.passes="grouped"`, the default).
 * `project_fused`: the same with `passes="fused"` (one policy pass, one 6-member critic pass).
+* `project_flat`, `project_fused_flat`: those two with Adam over one flat parameter vector
+  (`optax.flatten`), to see whether one optimiser kernel instead of one per leaf pays.
 * `floor`: written here with plain jnp matmuls and optax, no abstraction and no fusion tricks:
   lists of (W, b) per network, two separate critics, one backward pass through the sum of the
   three losses, one Adam.
@@ -58,8 +60,17 @@ def make_batches(key, g: int, b: int, obs: int, act: int) -> Transition:
 
 
 # --- project ----------------------------------------------------------------------------------
-def project_impl(cfg: SACConfig, obs: int, act: int, passes: str = "grouped"):
-    sac = SAC(dataclasses.replace(cfg, passes=passes), obs, act)
+class _FlatAdamSAC(SAC):
+    """The project's SAC with its Adam over one flat vector (`optax.flatten`): the same
+    elementwise arithmetic in one kernel instead of one per parameter leaf."""
+
+    @property
+    def optimiser(self) -> optax.GradientTransformation:
+        return optax.flatten(optax.adam(self.config.learning_rate))
+
+
+def project_impl(cfg: SACConfig, obs: int, act: int, passes: str = "grouped", flat=False):
+    sac = (_FlatAdamSAC if flat else SAC)(dataclasses.replace(cfg, passes=passes), obs, act)
     return sac.init, sac.update_many
 
 
@@ -189,6 +200,8 @@ def brax_impl(cfg: SACConfig, obs: int, act: int):
 IMPLS: dict[str, Callable] = {
     "project": project_impl,
     "project_fused": functools.partial(project_impl, passes="fused"),
+    "project_flat": functools.partial(project_impl, flat=True),
+    "project_fused_flat": functools.partial(project_impl, passes="fused", flat=True),
     "floor": floor_impl,
     "brax": brax_impl,
 }
@@ -296,13 +309,13 @@ def main(argv=None):
     if a.kernels:
         for name in a.impls:
             kernels[name] = kernels_per_update(name, cfg, a.obs, a.act)
-            print(f"  {name:13s} kernels per update: {kernels[name]}", flush=True)
+            print(f"  {name:18s} kernels per update: {kernels[name]}", flush=True)
     for seeds in a.seeds:
         for name in a.impls:
             r = time_impl(name, cfg, a.obs, a.act, seeds, a.updates, a.repeats)
             r["kernels_per_update"] = kernels.get(name)
             rows.append(r)
-            print(f"  {name:13s} seeds={seeds}: {r['us_per_update']:9.1f} us/update", flush=True)
+            print(f"  {name:18s} seeds={seeds}: {r['us_per_update']:9.1f} us/update", flush=True)
 
     dev = jax.devices()[0]
     header = (
@@ -311,12 +324,12 @@ def main(argv=None):
         f"{dev.platform} {getattr(dev, 'device_kind', '')}"
     )
     print("\n" + header)
-    print(f"{'impl':13s} {'seeds':>5s} {'us/update':>10s} {'us/seed-upd':>11s} {'vs floor':>9s}")
+    print(f"{'impl':18s} {'seeds':>5s} {'us/update':>10s} {'us/seed-upd':>11s} {'vs floor':>9s}")
     for r in rows:
         floor = next((x for x in rows if x["impl"] == "floor" and x["seeds"] == r["seeds"]), None)
         rel = f"{r['us_per_update'] / floor['us_per_update']:.2f}x" if floor else "-"
         print(
-            f"{r['impl']:13s} {r['seeds']:5d} {r['us_per_update']:10.1f} "
+            f"{r['impl']:18s} {r['seeds']:5d} {r['us_per_update']:10.1f} "
             f"{r['us_per_seed_update']:11.1f} {rel:>9s}"
         )
     if a.out:
