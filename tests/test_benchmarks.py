@@ -144,3 +144,46 @@ def test_profile_epoch_times_several_epochs_and_writes_each_seed_count(tmp_path,
     assert set(row["split_s"]) == {"env", "model_fit", "rollout", "sac"}
     assert all(v > 0 for v in [*row["split_s"].values(), *row["floor_s"].values()])
     assert "1st" in capsys.readouterr().out
+
+
+def test_kernel_count_counts_launches_not_fused_or_control_ops():
+    import jax
+    import jax.numpy as jnp
+
+    bench = _load("sac_update")
+    x = jnp.ones((64, 64))
+
+    def count(fn):
+        return bench.kernel_count(jax.jit(fn).lower(x).compile().as_text())
+
+    # one elementwise chain is one fusion, however many ops it fuses
+    assert count(lambda a: jnp.sin(a) * 2.0 + jnp.cos(a)) == 1
+    # a loop launches its body's work on every trip; the while itself launches nothing
+    loop = count(lambda a: jax.lax.fori_loop(0, 3, lambda i, b: jnp.tanh(b @ b), a))
+    once = count(lambda a: jnp.tanh(a @ a))
+    assert loop >= once >= 1
+    hlo = (
+        "HloModule m\n\n"
+        "%fused_computation (p: f32[4]) -> f32[4] {\n"
+        "  %p = f32[4]{0} parameter(0)\n"
+        "  ROOT %s = f32[4]{0} sine(%p)\n"
+        "}\n\n"
+        "ENTRY %main (x: f32[4]) -> f32[4] {\n"
+        "  %x = f32[4]{0} parameter(0)\n"
+        "  %f = f32[4]{0} fusion(%x), kind=kLoop, calls=%fused_computation\n"
+        '  ROOT %c = f32[4]{0} custom-call(%f), custom_call_target="x"\n'
+        "}\n"
+    )
+    assert bench.kernel_count(hlo) == 2
+
+
+def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path):
+    bench = _load("fit_loop")
+    out = tmp_path / "fit.json"
+    args = ["--rows", "600", "--epochs", "1", "--steps-per-trip", "1", "3", "--repeats", "1"]
+    bench.main([*args, "--out", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["steps_per_trip"] for r in rows] == [1, 3]
+    # 600 rows, 20% holdout: 480 training rows in minibatches of 256 -> 2 steps an epoch
+    assert all(r["minibatch_steps"] == 2 and r["epochs"] == 1 for r in rows)
+    assert all(r["ms_per_step"] > 0 for r in rows)
