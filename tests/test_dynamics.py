@@ -291,7 +291,7 @@ def test_steps_per_trip_changes_nothing_but_the_loop():
     buf = _tiny_buffer(200)  # 160 train rows: 10 minibatches of 16 (2 or 6 idle at 3 or 8)
     state = _jit(t["model"], "init")(jax.random.PRNGKey(0))
     ref, ref_m = t["fit"](state, buf, jax.random.key(7))
-    for spt in (1, 3, 8):
+    for spt in (3, 8):  # the reference is the CPU default, 1
         model = DynamicsEnsemble(dataclasses.replace(TINY_CFG, steps_per_trip=spt), 2, 1)
         got, m = jax.jit(model.fit)(state, buf, jax.random.key(7))
         chex.assert_trees_all_close(got, ref, atol=1e-6)
