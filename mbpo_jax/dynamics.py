@@ -490,9 +490,8 @@ class DynamicsEnsemble:
 
         The loops are `lax.while_loop`s over traced trip counts (epochs, ceil(n_train /
         batch_size / steps_per_trip) trips of minibatches): compute scales with the current
-        size. Only the per-epoch
-        permutation is a sort over the full capacity (M * C log C, negligible next to the
-        network passes).
+        size. Only the per-epoch permutation is a sort over the full capacity (M * C log C,
+        negligible next to the network passes).
 
         Args:
             state: current EnsembleState.
