@@ -153,7 +153,10 @@ def test_mjx_epoch_traces_with_stable_structure(name):
     algo = MBPO(cfg)
     with jax.checking_leaks():  # the env must not be built inside the jitted init
         state = algo.init(seeds=[0, 1])
-    algo.env.reset(jax.random.PRNGKey(0))
+    # A tracer left in the env by the jitted init also fails a later jitted call (~7 s to
+    # compile; an eager MJX reset costs ~45 s of op-by-op dispatch on the CI CPU, and neither
+    # `eval_shape` nor `lower` checks for leaked tracers).
+    jax.jit(algo.env.reset)(jax.random.PRNGKey(0))
     new_state, metrics = jax.eval_shape(algo._train_epoch, state)
     assert jax.tree.structure(new_state) == jax.tree.structure(state)
     for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(state), strict=True):
