@@ -134,7 +134,7 @@ def test_backward_spin_scores_positive(flip, step):
     qpos = jnp.tile(jnp.asarray(flip.mj_model.qpos0, jnp.float32), (n, 1)).at[:, 1].set(1.0)
     spin = jnp.array([-5.0, -2.0, 2.0, 5.0])  # rooty velocity; airborne so the spin persists
     qvel = jnp.zeros((n, 9)).at[:, 2].set(spin)
-    state = jax.vmap(flip.reset_to)(qpos, qvel)
+    state = jax.jit(jax.vmap(flip.reset_to))(qpos, qvel)  # eager MJX forward: ~40 s on CPU
     nxt = step(state, jnp.zeros((n, 6)))
     reward = np.asarray(nxt.reward)
     print(f"\n[halfcheetah_flip] rooty velocity {np.asarray(spin)} -> reward {reward}")
