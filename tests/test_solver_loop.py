@@ -119,7 +119,7 @@ def cube_steps():
     out = {}
     for loop in ("while", "fixed"):
         env = envs.make("ohob_cube", physics=f"fast {loop}")
-        state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), 6))
+        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 6))
 
         def run(state, key, env=env):
             def body(s, k):
