@@ -245,14 +245,20 @@ def kernel_count(compiled_text: str) -> int:
     return count
 
 
-def kernels_per_update(name, cfg, obs, act) -> int:
-    """`kernel_count` of one update: update_many over one batch (XLA inlines the 1-trip loop)."""
+def compiled_update_stats(name, cfg, obs, act) -> dict:
+    """Kernels (`kernel_count`) and XLA's FLOP estimate of one update, from one compile.
+
+    The program is update_many over one batch (XLA inlines the 1-trip loop, so the cost
+    analysis sees its body).
+    """
     init, update_many = IMPLS[name](cfg, obs, act)
     key = jax.random.PRNGKey(0)
     batches = make_batches(key, 1, cfg.batch_size, obs, act)
     fn = jax.jit(lambda s, b, k: update_many(s, b, k)[0])
-    state = jax.eval_shape(init, key)
-    return kernel_count(fn.lower(state, batches, key).compile().as_text())
+    compiled = fn.lower(jax.eval_shape(init, key), batches, key).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost  # a list in older jax
+    return {"kernels": kernel_count(compiled.as_text()), "flops": float(cost.get("flops", 0.0))}
 
 
 def time_impl(name, cfg, obs, act, seeds, updates, repeats) -> dict:
@@ -299,7 +305,9 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
     p.add_argument("--impls", nargs="+", default=list(IMPLS), choices=list(IMPLS))
     p.add_argument(
-        "--kernels", action="store_true", help="also count each update's kernels (compile only)"
+        "--kernels",
+        action="store_true",
+        help="also count each update's kernels and XLA's FLOP estimate (compile only)",
     )
     p.add_argument("--out", type=str, default=None)
     a = p.parse_args(argv)
@@ -308,12 +316,18 @@ def main(argv=None):
     rows, kernels = [], {}
     if a.kernels:
         for name in a.impls:
-            kernels[name] = kernels_per_update(name, cfg, a.obs, a.act)
-            print(f"  {name:18s} kernels per update: {kernels[name]}", flush=True)
+            kernels[name] = compiled_update_stats(name, cfg, a.obs, a.act)
+            k = kernels[name]
+            print(
+                f"  {name:18s} kernels per update: {k['kernels']}, "
+                f"GFLOP per update: {k['flops'] / 1e9:.3f}",
+                flush=True,
+            )
     for seeds in a.seeds:
         for name in a.impls:
             r = time_impl(name, cfg, a.obs, a.act, seeds, a.updates, a.repeats)
-            r["kernels_per_update"] = kernels.get(name)
+            r["kernels_per_update"] = kernels.get(name, {}).get("kernels")
+            r["flops_per_update"] = kernels.get(name, {}).get("flops")
             rows.append(r)
             print(f"  {name:18s} seeds={seeds}: {r['us_per_update']:9.1f} us/update", flush=True)
 

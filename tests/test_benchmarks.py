@@ -177,6 +177,19 @@ def test_kernel_count_counts_launches_not_fused_or_control_ops():
     assert bench.kernel_count(hlo) == 2
 
 
+def test_update_stats_see_the_fused_passes_extra_flops_in_fewer_kernels():
+    from mbpo_jax.sac import SACConfig
+
+    bench = _load("sac_update")
+    cfg = SACConfig(hidden_sizes=(64, 64), batch_size=64)
+    grouped = bench.compiled_update_stats("project", cfg, 11, 3)
+    fused = bench.compiled_update_stats("project_fused", cfg, 11, 3)
+    # the fused backward also runs through the zero-gradient rows and members: ~1.5x the
+    # arithmetic (0.861 against 0.572 GFLOP at 2x256, batch 256), in fewer kernels
+    assert 1.2 < fused["flops"] / grouped["flops"] < 1.8
+    assert 0 < fused["kernels"] < grouped["kernels"]
+
+
 def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path):
     bench = _load("fit_loop")
     out = tmp_path / "fit.json"
