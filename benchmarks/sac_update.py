@@ -313,11 +313,10 @@ def main(argv=None):
     a = p.parse_args(argv)
     cfg = SACConfig(hidden_sizes=tuple(a.hidden), batch_size=a.batch)
 
-    rows, kernels = [], {}
+    rows, stats = [], {}
     if a.kernels:
         for name in a.impls:
-            kernels[name] = compiled_update_stats(name, cfg, a.obs, a.act)
-            k = kernels[name]
+            stats[name] = k = compiled_update_stats(name, cfg, a.obs, a.act)
             print(
                 f"  {name:18s} kernels per update: {k['kernels']}, "
                 f"GFLOP per update: {k['flops'] / 1e9:.3f}",
@@ -326,8 +325,8 @@ def main(argv=None):
     for seeds in a.seeds:
         for name in a.impls:
             r = time_impl(name, cfg, a.obs, a.act, seeds, a.updates, a.repeats)
-            r["kernels_per_update"] = kernels.get(name, {}).get("kernels")
-            r["flops_per_update"] = kernels.get(name, {}).get("flops")
+            r["kernels_per_update"] = stats.get(name, {}).get("kernels")
+            r["flops_per_update"] = stats.get(name, {}).get("flops")
             rows.append(r)
             print(f"  {name:18s} seeds={seeds}: {r['us_per_update']:9.1f} us/update", flush=True)
 
