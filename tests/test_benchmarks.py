@@ -200,3 +200,19 @@ def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path)
     # 600 rows, 20% holdout: 480 training rows in minibatches of 256 -> 2 steps an epoch
     assert all(r["minibatch_steps"] == 2 and r["epochs"] == 1 for r in rows)
     assert all(r["ms_per_step"] > 0 for r in rows)
+
+
+def test_sac_inloop_reports_the_difference_per_extra_update_and_writes_it(tmp_path):
+    bench = _load("sac_inloop")
+    out = tmp_path / "inloop.json"
+    args = "--updates 4 --hidden 16 16 --batch 16 --num-envs 2 --steps 3 --repeats 1 --capacity 64"
+    r = bench.main([*args.split(), "--out", str(out)])
+    assert r["in_loop_update_ms"] == pytest.approx(
+        (r["step_ms_at_updates"] - r["step_ms_at_1"]) / 3
+    )
+    for name in ("step_ms_at_updates", "step_ms_at_1", "alone_update_ms_metrics_dropped"):
+        assert 0 < r[name] < 1e4, name
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row == r
+    with pytest.raises(SystemExit):
+        bench.main(["--updates", "1"])
