@@ -116,8 +116,9 @@ class EnsembleConfig:
             fixed-length inner scan whose steps past the epoch's end change nothing. A GPU reads
             a while loop's predicate back to the host on every trip, so more steps per trip
             mean fewer round trips, at the price of up to steps_per_trip - 1 idle steps an
-            epoch (structure; the result is the same for every value). 0: 1 on a CPU, where a
-            trip costs nothing extra, else 8 (`trip_steps`).
+            epoch (structure; the result is the same for every value). Default 1: on the H100
+            8 steps a trip were 3-4% slower than 1 (benchmarks/RESULTS.md, session I), so the
+            round trips cost less than the idle steps.
     """
 
     num_members: int = 7
@@ -136,7 +137,7 @@ class EnsembleConfig:
     holdout_ratio: float = 0.2
     improvement_threshold: float = 0.01
     logvar_bound_penalty: float = 0.01
-    steps_per_trip: int = 0
+    steps_per_trip: int = 1
 
     def validate(self) -> None:
         """Raises ValueError naming the first invalid field."""
@@ -156,8 +157,8 @@ class EnsembleConfig:
             )
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
-        if self.steps_per_trip < 0:
-            raise ValueError(f"steps_per_trip must be >= 0 (0: auto), got {self.steps_per_trip}")
+        if self.steps_per_trip < 1:
+            raise ValueError(f"steps_per_trip must be >= 1, got {self.steps_per_trip}")
         if self.max_epochs < 1:
             raise ValueError(f"max_epochs must be >= 1, got {self.max_epochs}")
         if self.max_holdout < 0:
@@ -182,13 +183,6 @@ class EnsembleConfig:
             )
         if self.logvar_bound_penalty < 0:
             raise ValueError(f"logvar_bound_penalty must be >= 0, got {self.logvar_bound_penalty}")
-
-    @property
-    def trip_steps(self) -> int:
-        """`steps_per_trip`, with 0 resolved for the default backend."""
-        if self.steps_per_trip:
-            return self.steps_per_trip
-        return 1 if jax.default_backend() == "cpu" else 8
 
     @property
     def layer_weight_decays(self) -> tuple[float, ...]:
@@ -559,7 +553,7 @@ class DynamicsEnsemble:
             # the last trip) ever clamps.
             return jnp.pad(idx, ((0, 0), (0, spt * bs)))
 
-        spt = c.trip_steps
+        spt = c.steps_per_trip
         n_trips = (n_batches + spt - 1) // spt
 
         def run_epoch(params, opt_state, active, k):

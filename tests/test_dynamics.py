@@ -130,7 +130,7 @@ def test_config_defaults_and_validate():
         "holdout_ratio": {"holdout_ratio": 1.0},
         "activation": {"activation": "swishy"},
         "patience": {"patience": 0},
-        "steps_per_trip": {"steps_per_trip": -1},
+        "steps_per_trip": {"steps_per_trip": 0},
     }
     for field, kw in bad.items():
         with pytest.raises(ValueError, match=field):

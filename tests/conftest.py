@@ -1,0 +1,23 @@
+"""Test-session setup: one persistent XLA compilation cache shared by all tests and workers.
+
+Many tests compile the same programs (an environment's step, an MBPO epoch of a tiny preset),
+and on a 2-core CPU an MJX step costs 15-40 s to compile. With the cache the first test to
+compile a program pays for it and the rest, in either xdist worker or in a benchmark run as a
+child process, load it. The cache is keyed by the program, the compile options and the
+jax/XLA version, so a hit is the same executable.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import jax
+
+_CACHE = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax-compilation"
+
+if os.environ.get("MBPO_TEST_JAX_CACHE", "1") != "0":
+    _CACHE.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))  # for child processes
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
