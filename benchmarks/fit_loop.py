@@ -3,11 +3,14 @@
 `DynamicsEnsemble.fit` runs its minibatches in a `lax.while_loop` whose trip count depends on
 the data size. On a GPU every trip reads the loop predicate back to the host, which drains the
 launch queue; `EnsembleConfig.steps_per_trip` takes that many minibatch steps per trip (a
-fixed-length inner scan, idle steps masked). This benchmark fits the MBPO Hopper ensemble (7
-members of 4x200, batch 256, inputs 11 + 3, targets 11 + 1) on random data of each --rows
-size for exactly --epochs epochs (early stopping off), for each --steps-per-trip value and
---seeds seeds vmapped, and reports milliseconds per minibatch step (one step of all members
-of all seeds). Compilation is excluded (one warm-up call); median of --repeats calls.
+fixed-length inner scan, idle steps masked). On the H100 the round trips proved cheaper than
+the idle steps (8 a trip was 3.8% slower than 1, benchmarks/RESULTS.md), so the default is 1.
+
+This benchmark fits the MBPO Hopper ensemble (7 members of 4x200, batch 256, inputs 11 + 3,
+targets 11 + 1) on random data of each --rows size for exactly --epochs epochs (early stopping
+off), for each --steps-per-trip value and --seeds seeds vmapped, and reports milliseconds per
+minibatch step (one step of all members of all seeds). Compilation is excluded (one warm-up
+call); median of --repeats calls.
 
     python benchmarks/fit_loop.py --rows 20000 100000 --steps-per-trip 1 8 --seeds 1 4
     python benchmarks/fit_loop.py --rows 2000 --epochs 2 --steps-per-trip 1 8   # CPU check
