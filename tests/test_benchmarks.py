@@ -8,6 +8,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -216,3 +218,24 @@ def test_sac_inloop_reports_the_difference_per_extra_update_and_writes_it(tmp_pa
     assert row == r
     with pytest.raises(SystemExit):
         bench.main(["--updates", "1"])
+
+
+def test_critic_layout_compares_the_same_critics_and_writes_rows(tmp_path):
+    bench = _load("critic_layout")
+    key = jax.random.PRNGKey(3)
+    p_sep, q_sep = bench.critic_fns("separate", (8, 8), 3, 2, key)
+    p_bat, q_bat = bench.critic_fns("batched", (8, 8), 3, 2, key)
+    # the separate critics' parameters stacked on a member axis are a TwinQ's parameters
+    stacked = {"mlp": jax.tree.map(lambda x, y: np.stack([x, y]), *p_sep)}
+    assert jax.tree.map(np.shape, stacked) == jax.tree.map(np.shape, p_bat)
+    obs = jax.random.normal(jax.random.PRNGKey(4), (5, 3))
+    act = jax.random.uniform(jax.random.PRNGKey(5), (5, 2), minval=-1.0, maxval=1.0)
+    q_s, q_b = np.asarray(q_sep(p_sep, obs, act)), np.asarray(q_bat(stacked, obs, act))
+    assert q_s.shape == (2, 5) and np.abs(q_s[0] - q_s[1]).max() > 1e-3  # two distinct critics
+    np.testing.assert_allclose(q_b, q_s, rtol=1e-5, atol=1e-6)
+    out = tmp_path / "layout.json"
+    args = "--batch 8 --hidden 8 8 --steps 2 --repeats 1"
+    rows = bench.main([*args.split(), "--out", str(out)])
+    assert [r["layout"] for r in rows] == ["batched", "separate"]
+    assert all(0 < r["us_per_step"] < 1e7 for r in rows)
+    assert json.loads(out.read_text())["rows"] == rows
