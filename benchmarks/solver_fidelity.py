@@ -36,12 +36,13 @@ def fidelity(pair: GymnasiumPair, states: int, traj: int, steps: int, atol: floa
     qpos, qvel = pair.random_states(rng, states)
     actions = rng.uniform(-1.0, 1.0, (1, states, pair.env.action_size))
     obs_g, _, _, ncon = pair.gym_rollout(qpos, qvel, actions)
-    obs_m, _, _ = pair.mjx_rollout(qpos, qvel, actions)
+    obs_m, _, _ = pair.mjx_rollout(qpos, qvel, actions, batch=max(states, traj))
     rng = np.random.default_rng(2)
     qpos, qvel = pair.trajectory_states(rng, traj)
     actions = rng.uniform(-1.0, 1.0, (steps, traj, pair.env.action_size))
     traj_g, _, _, _ = pair.gym_rollout(qpos, qvel, actions)
-    traj_m, _, _ = pair.mjx_rollout(qpos, qvel, actions)
+    # one batch size for both rollouts: one compiled step
+    traj_m, _, _ = pair.mjx_rollout(qpos, qvel, actions, batch=max(states, traj))
     err = np.abs(traj_m - traj_g).max(axis=-1)  # [T, n]
     return {
         "one_step_max_err": float(np.abs(obs_m - obs_g).max()),

@@ -77,12 +77,27 @@ class GymnasiumPair:
                 obs[k, i], rew[k, i], term[k, i], _, _ = self.gym.step(actions[k, i])
         return obs, rew, term, ncon
 
-    def mjx_rollout(self, qpos, qvel, actions):
+    def mjx_rollout(self, qpos, qvel, actions, batch: int | None = None):
+        """MJX trajectories. actions [T, n, A] -> obs [T, n, O], reward [T, n], terminated.
+
+        Args:
+            qpos, qvel: [n, nq], [n, nv] start states.
+            actions: [T, n, A].
+            batch: run the jitted step at this batch size (>= n; the first state and its
+                actions fill the extra rows, whose results are dropped), so that calls with
+                different n share one compiled step. Default: n.
+        """
+        n = qpos.shape[0]
+        batch = n if batch is None else batch
+        if batch < n:
+            raise ValueError(f"batch {batch} is smaller than the {n} states")
+        fill = np.r_[np.arange(n), np.zeros(batch - n, dtype=int)]
+        qpos, qvel, actions = qpos[fill], qvel[fill], np.asarray(actions)[:, fill]
         state = self.reset_to(jnp.asarray(qpos), jnp.asarray(qvel))
         obs, rew, term = [], [], []
         for a in actions:
             state = self.step(state, jnp.asarray(a, dtype=jnp.float32))
-            obs.append(np.asarray(state.obs))
-            rew.append(np.asarray(state.reward))
-            term.append(np.asarray(state.done) > 0)
+            obs.append(np.asarray(state.obs)[:n])
+            rew.append(np.asarray(state.reward)[:n])
+            term.append(np.asarray(state.done)[:n] > 0)
         return np.stack(obs), np.stack(rew), np.stack(term)

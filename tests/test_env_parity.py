@@ -74,7 +74,8 @@ def test_trajectory_stays_close(case):
     qpos, qvel = case.trajectory_states(rng, N_TRAJ)
     actions = rng.uniform(-1.0, 1.0, (T_TRAJ, N_TRAJ, case.env.action_size))
     obs_g, _, term_g, _ = case.gym_rollout(qpos, qvel, actions)
-    obs_m, _, term_m = case.mjx_rollout(qpos, qvel, actions)
+    # at the one-step test's batch, so both tests run the same compiled step
+    obs_m, _, term_m = case.mjx_rollout(qpos, qvel, actions, batch=N_STATES)
     err = np.abs(obs_m - obs_g).max(axis=-1)  # [T, n]
     worst, median = err.max(axis=1), np.median(err, axis=1)
 
