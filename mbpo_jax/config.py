@@ -180,7 +180,12 @@ class MBPOConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> MBPOConfig:
         d = dict(d)
-        d["ensemble"] = _build(EnsembleConfig, d.get("ensemble", {}))
+        ensemble = dict(d.get("ensemble", {}))
+        if ensemble.get("steps_per_trip") == 0:
+            # runs saved before 2026-12-14 stored 0 ("auto"); the fit is the same for every
+            # value, so such a run resumes with today's default
+            ensemble["steps_per_trip"] = EnsembleConfig.steps_per_trip
+        d["ensemble"] = _build(EnsembleConfig, ensemble)
         d["sac"] = _build(SACConfig, d.get("sac", {}))
         d["env_options"] = tuple(tuple(p) for p in d.get("env_options", ()))
         d["rollout_schedule"] = tuple(d.get("rollout_schedule", cls.rollout_schedule))

@@ -110,6 +110,15 @@ def test_json_round_trip():
         MBPOConfig.from_dict({**cfg.to_dict(), "nonsense": 1})
 
 
+def test_config_saved_with_the_old_auto_steps_per_trip_loads():
+    saved = preset("hopper").to_dict()
+    saved["ensemble"]["steps_per_trip"] = 0  # the "auto" default of runs before 2026-12-14
+    cfg = MBPOConfig.from_dict(json.loads(json.dumps(saved)))
+    assert cfg.ensemble.steps_per_trip == 1
+    assert cfg == preset("hopper")
+    cfg.validate()
+
+
 def test_solver_physics_validates():
     cfg = dataclasses.replace(preset("hopper"), physics="solver 4:1").validate()
     assert cfg.physics == "solver 4:1"
