@@ -2,8 +2,9 @@
 # One GPU-machine call of the benchmark suite: `bash benchmarks/gpu_run.sh PART [ARGS]`.
 # Installs the carried wheels, then runs PART. Make them on the CPU machine with
 # `bash ../shared/device/prepare-wheels.sh trimesh` (MJX 3.17 imports trimesh, which the GPU image
-# lacks) and carry `.whl`. Results go to $RES (/tmp/res) and are packed into $OUT/results.tgz on
-# exit, since a call brings back at most 8 files. Parts are sized to end well inside a 10-minute call.
+# lacks) and carry `.whl`. Results go to $RES (default /tmp/res) and are packed into
+# $OUT/results.tgz as they come and on exit, since a call brings back at most 8 files. Parts are
+# sized to end well inside a 10-minute call.
 set -uo pipefail
 # SKIP_WHEELS=1: a machine that already has the packages (a CPU dry run of a part)
 if [ -z "${SKIP_WHEELS:-}" ]; then
@@ -15,15 +16,27 @@ if [ -z "${SKIP_WHEELS:-}" ]; then
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
-RES=/tmp/res
+RES=${RES:-/tmp/res}
 export RES  # for command lines given as PART (the last case below)
 # KEEP_RES=1: a later gpu_run.sh in the same call adds to the results of an earlier one
 # (e.g. `train_bg 0 ...; KEEP_RES=1 SKIP_WHEELS=1 bash gpu_run.sh plan; ... monitor N`)
 [ -z "${KEEP_RES:-}" ] && rm -rf "$RES"
 mkdir -p "$OUT" "$RES"
-pack() { tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null; }
-# packed on exit and after every run: a call cut off at its time limit skips the trap
-trap pack EXIT
+pack() {
+  # Through a temporary name, so a pack cut off halfway leaves the previous archive whole, and
+  # one at a time (the periodic packer below may be mid-pack when the exit trap packs).
+  (
+    command -v flock > /dev/null && flock 9
+    tar czf "$OUT/results.$BASHPID.part" -C "$RES" . 2>/dev/null \
+      && mv -f "$OUT/results.$BASHPID.part" "$OUT/results.tgz"
+  ) 9> /tmp/gpu_run.pack.lock
+}
+# Packed on exit, after every run, and every PACK_EVERY seconds while a part runs: a call cut
+# off at its time limit, or whose machine is taken back, gets no EXIT trap (session I lost a
+# 470 s call's results that way).
+( while sleep "${PACK_EVERY:-20}"; do pack; done ) &
+packer=$!
+trap 'kill $packer 2>/dev/null; pack' EXIT
 nvidia-smi 2>/dev/null --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$RES/gpu.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" 2>&1 | grep -v warp
 part=${1:?usage: gpu_run.sh PART... (sac plan profile memory xla) | train_bg SECONDS ARGS | monitor SECONDS | "COMMAND"}

@@ -6,6 +6,11 @@ must write its JSON as rows arrive, not only at the end.
 
 import importlib.util
 import json
+import os
+import signal
+import subprocess
+import tarfile
+import time
 from pathlib import Path
 
 import jax
@@ -239,3 +244,52 @@ def test_critic_layout_compares_the_same_critics_and_writes_rows(tmp_path):
     assert [r["layout"] for r in rows] == ["batched", "separate"]
     assert all(0 < r["us_per_step"] < 1e7 for r in rows)
     assert json.loads(out.read_text())["rows"] == rows
+
+
+def _gpu_run(tmp_path, command, **env):
+    """Starts `gpu_run.sh COMMAND` as its own process group, as a device call runs it."""
+    env = {
+        **os.environ,
+        "SKIP_WHEELS": "1",
+        "OUT": str(tmp_path / "out"),
+        "RES": str(tmp_path / "res"),
+        **env,
+    }
+    return subprocess.Popen(
+        ["bash", str(ROOT / "benchmarks" / "gpu_run.sh"), command],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+
+
+def _packed(out: Path) -> set[str]:
+    try:
+        with tarfile.open(out / "results.tgz") as tar:
+            return {Path(n).name for n in tar.getnames()}
+    except (FileNotFoundError, tarfile.ReadError, EOFError):
+        return set()
+
+
+def test_gpu_run_packs_results_while_a_part_runs_so_a_killed_call_keeps_them(tmp_path):
+    # A call stopped at its limit, or whose machine is taken back, is killed outright: no EXIT
+    # trap runs, so only the periodic pack can save what the part has written so far.
+    proc = _gpu_run(tmp_path, "echo 1 > $RES/row.json; sleep 120", PACK_EVERY="1")
+    try:
+        deadline = time.monotonic() + 60
+        while "row.json" not in _packed(tmp_path / "out") and time.monotonic() < deadline:
+            time.sleep(0.5)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert "row.json" in _packed(tmp_path / "out")
+
+
+def test_gpu_run_packs_on_exit_and_leaves_no_temporaries(tmp_path):
+    proc = _gpu_run(tmp_path, "echo 1 > $RES/last.json", PACK_EVERY="600")
+    assert proc.wait(timeout=120) == 0
+    out = tmp_path / "out"
+    assert "last.json" in _packed(out)
+    assert sorted(p.name for p in out.iterdir()) == ["results.tgz"]
