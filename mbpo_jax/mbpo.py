@@ -26,6 +26,7 @@ import dataclasses
 import functools
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
@@ -277,11 +278,42 @@ class MBPO:
         Returns:
             The new state and per-seed epoch metrics, each of shape [S].
         """
-        return self._train_epoch_jit(state)
+        program = self._executables.get(_signature("epoch", state), self._train_epoch_jit)
+        return program(state)
 
     @functools.cached_property
     def _train_epoch_jit(self):
         return jax.jit(self._train_epoch, donate_argnums=0)
+
+    def compile(self, state: TrainState) -> float:
+        """Compiles the epoch and the evaluation for `state`'s shapes, the two side by side.
+
+        XLA compiles a program mostly on one thread and releases the GIL while it does, so the
+        two programs compile in parallel threads (`hopper-cpu-quick`, 1 seed, 2 CPU cores:
+        144 s one after the other, 105 s together, tracing included; benchmarks/RESULTS.md,
+        `benchmarks/compile_ahead.py`). Later `train_epoch`
+        and `evaluate` calls whose arguments have these shapes run the executables built here
+        (the same programs jit would build); calls with other shapes still go through jit.
+
+        Returns:
+            Seconds spent tracing and compiling.
+        """
+        t0 = time.perf_counter()
+        params, key = state.seeds.sac.policy_params, jax.random.PRNGKey(0)
+        # tracing holds the GIL, so the programs are lowered one after the other
+        lowered = {
+            _signature("epoch", state): self._train_epoch_jit.lower(state),
+            _signature("evaluate", params, key): self._evaluate_jit.lower(params, key),
+        }
+        with ThreadPoolExecutor(len(lowered)) as pool:
+            compiled = list(pool.map(lambda program: program.compile(), lowered.values()))
+        self._executables.update(zip(lowered, compiled, strict=True))
+        return time.perf_counter() - t0
+
+    @functools.cached_property
+    def _executables(self) -> dict[tuple, Any]:
+        # ahead-of-time compiled programs from `compile`, keyed by `_signature`
+        return {}
 
     @property
     def chunk_steps(self) -> int | None:
@@ -420,7 +452,9 @@ class MBPO:
     # --- evaluation ----------------------------------------------------------------------
     def evaluate(self, state: TrainState, key: jax.Array) -> jax.Array:
         """Returns of `eval_episodes` parallel deterministic test episodes per seed, [S, N]."""
-        return self._evaluate_jit(state.seeds.sac.policy_params, key)
+        params = state.seeds.sac.policy_params
+        program = self._executables.get(_signature("evaluate", params, key), self._evaluate_jit)
+        return program(params, key)
 
     @functools.cached_property
     def _evaluate_jit(self):
@@ -516,6 +550,13 @@ def commit(state: TrainState) -> TrainState:
     the whole program again.
     """
     return jax.device_put(state, jax.devices()[0])
+
+
+def _signature(name: str, *args: Any) -> tuple:
+    """What an ahead-of-time executable is specific to: tree structure, shapes and dtypes."""
+    leaves, treedef = jax.tree.flatten(args)
+    avals = tuple((x.shape, x.dtype, getattr(x, "weak_type", False)) for x in leaves)
+    return name, treedef, avals
 
 
 def _as_dict(metrics: Any) -> dict[str, jax.Array]:

@@ -160,17 +160,20 @@ def run(args) -> int:
         record["run"] = {"seeds": seeds}
         checkpoint.write_config(out, record)
     jax.block_until_ready(state)
+    init_s = time.perf_counter() - t0
+    # the epoch and evaluation programs compile side by side before the first epoch, so every
+    # epoch's time/epoch is the steady-state time
+    compile_s = algo.compile(state)
     print(
         f"mbpo-train: {config.env} ({config.physics} physics), {len(seeds)} seed(s), "
         f"{num_epochs} epochs of "
         f"{config.steps_per_epoch} steps on {jax.devices()[0]}; "
-        f"init {time.perf_counter() - t0:.1f}s"
+        f"init {init_s:.1f}s, compile {compile_s:.1f}s"
     )
 
     writer = JsonlWriter(os.path.join(out, "metrics.jsonl"), append=bool(args.resume))
     progress = _Progress(num_epochs, start_epoch, disable=args.no_progress)
     split = None
-    first_call_s = 0.0
     try:
         for epoch in range(start_epoch, num_epochs):
             t_epoch = time.perf_counter()
@@ -183,10 +186,8 @@ def run(args) -> int:
                 "time/epoch": epoch_s,
                 **metrics,
             }
-            # the first call of a process compiles; later epochs show the steady-state time
-            first_call_s = epoch_s if epoch == start_epoch else first_call_s
-            if epoch == start_epoch + 1:
-                record["time/compile"] = max(first_call_s - epoch_s, 0.0)
+            if epoch == start_epoch:
+                record["time/compile"] = compile_s
             if (epoch + 1) % config.eval_every == 0 or epoch + 1 == num_epochs:
                 t_eval = time.perf_counter()
                 key = jax.random.fold_in(jax.random.PRNGKey(args.eval_seed), epoch + 1)

@@ -129,6 +129,15 @@ def test_epoch_memory_reports_state_temp_and_no_buffer_copies(tmp_path):
     assert one["model_buffer_copies"] == two["model_buffer_copies"] == 0
 
 
+def test_compile_ahead_times_each_mode_in_its_own_process(tmp_path):
+    bench = _load("compile_ahead")
+    out = tmp_path / "compile.json"
+    bench.main(["--preset", "point_mass", "--out", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["mode"] for r in rows] == ["sequential", "parallel"]
+    assert all(r["seconds"] > 0 and r["preset"] == "point_mass" for r in rows)
+
+
 def test_buffer_copies_counts_copies_of_capacity_sized_arrays():
     bench = _load("epoch_memory")
     hlo = (

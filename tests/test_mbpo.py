@@ -119,6 +119,26 @@ def test_resume_continues_exactly(run, tmp_path):
         np.testing.assert_array_equal(v, metrics[3][name], err_msg=name)
 
 
+def test_compile_ahead_runs_the_same_programs(run):
+    algo, states, metrics = run
+    key = jax.random.PRNGKey(3)
+    fresh = MBPO(algo.config)
+    state = fresh.init(seeds=[0, 1])
+    assert fresh.compile(state) > 0
+    for epoch in range(2):  # an exploration and a learning epoch
+        state, m = fresh.train_epoch(state)
+        for name, v in jax.device_get(m).items():
+            np.testing.assert_array_equal(v, metrics[epoch][name], err_msg=name)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(states[2]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(fresh.evaluate(state, key), algo.evaluate(states[2], key))
+    # the ahead-of-time executables ran, not jit's
+    assert fresh._train_epoch_jit._cache_size() == 0 and fresh._evaluate_jit._cache_size() == 0
+    # a state of other shapes (one seed) still runs, through jit
+    fresh.train_epoch(fresh.init(seeds=[0]))
+    assert fresh._train_epoch_jit._cache_size() == 1
+
+
 def test_learns_point_mass_better_than_random(run):
     algo, states, _ = run
     key = jax.random.PRNGKey(7)

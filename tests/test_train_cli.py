@@ -35,7 +35,8 @@ def test_outputs(run_dir):
     for key in ("eval/return_mean", "eval/return_std", "sac/critic_loss", "model/holdout_mse",
                 "rollout/length", "time/epoch", "buffer/env_size"):  # fmt: skip
         assert key in last, key
-    assert len(last["eval/return_mean"]) == 1 and "time/compile" in lines[1]
+    assert len(last["eval/return_mean"]) == 1 and lines[0]["time/compile"] > 0
+    assert "time/compile" not in lines[1]  # compiled once, before the first epoch
 
 
 def test_resume_extends_and_refuses_overwrite(run_dir, capsys):
