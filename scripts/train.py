@@ -160,16 +160,19 @@ def run(args) -> int:
         record["run"] = {"seeds": seeds}
         checkpoint.write_config(out, record)
     jax.block_until_ready(state)
-    init_s = time.perf_counter() - t0
-    # the epoch and evaluation programs compile side by side before the first epoch, so every
-    # epoch's time/epoch is the steady-state time
-    compile_s = algo.compile(state)
+    # this line comes before the compile (minutes on a CPU): benchmarks/gpu_run.sh reads the
+    # physics from it to stop a mistaken run early
     print(
         f"mbpo-train: {config.env} ({config.physics} physics), {len(seeds)} seed(s), "
         f"{num_epochs} epochs of "
         f"{config.steps_per_epoch} steps on {jax.devices()[0]}; "
-        f"init {init_s:.1f}s, compile {compile_s:.1f}s"
+        f"init {time.perf_counter() - t0:.1f}s",
+        flush=True,
     )
+    # the epoch and evaluation programs compile side by side before the first epoch, so every
+    # epoch's time/epoch is the steady-state time
+    compile_s = algo.compile(state)
+    print(f"mbpo-train: compiled the epoch and the evaluation in {compile_s:.1f}s", flush=True)
 
     writer = JsonlWriter(os.path.join(out, "metrics.jsonl"), append=bool(args.resume))
     progress = _Progress(num_epochs, start_epoch, disable=args.no_progress)

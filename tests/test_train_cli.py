@@ -100,3 +100,17 @@ def test_warns_of_the_cpu_large_batch_hang_only_above_2048(capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
     _warn_cpu_large_batch(cfg, 21)
     assert capsys.readouterr().err == ""
+
+
+def test_first_line_names_the_physics_before_the_compile(tmp_path, monkeypatch, capsys):
+    # benchmarks/gpu_run.sh reads the physics from that line to stop a mistaken run early, so
+    # it must not wait for the compile (minutes)
+    from mbpo_jax.mbpo import MBPO
+
+    def compile_reached(self, state):
+        raise RuntimeError("compile reached")
+
+    monkeypatch.setattr(MBPO, "compile", compile_reached)
+    with pytest.raises(RuntimeError, match="compile reached"):
+        main([*QUICK, "--total-steps", "100", "--out", str(tmp_path / "run")])
+    assert "mbpo-train: point_mass (faithful physics), 1 seed(s)" in capsys.readouterr().out
