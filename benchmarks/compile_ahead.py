@@ -2,9 +2,9 @@
 
 `MBPO.compile` lowers both programs and then compiles them in two threads, since XLA compiles a
 program mostly on one thread and releases the GIL meanwhile. This benchmark measures that against
-compiling them one after the other, each mode in a fresh process (so neither finds the other's
-programs in a cache) with the persistent compilation cache off. Nothing runs: the state is built
-with `jax.eval_shape`.
+the same call compiling them one after the other (`parallel=False`), each mode in a fresh
+process (so neither finds the other's programs in a cache) with the persistent compilation cache
+off. Nothing runs: the state is built with `jax.eval_shape`.
 
     python benchmarks/compile_ahead.py --preset hopper-cpu-quick --seeds 1 --out compile.json
 """
@@ -15,7 +15,6 @@ import argparse
 import json
 import subprocess
 import sys
-import time
 
 MODES = ("sequential", "parallel")
 
@@ -29,18 +28,12 @@ def worker(preset_name: str, seeds: int, mode: str, overrides: list[str]) -> dic
     jax.config.update("jax_enable_compilation_cache", False)
     algo = MBPO(override(preset(preset_name), overrides).validate())
     state = jax.eval_shape(lambda: algo.init(seeds))
-    t0 = time.perf_counter()
-    if mode == "parallel":
-        algo.compile(state)
-    else:
-        params, key = state.seeds.sac.policy_params, jax.random.PRNGKey(0)
-        algo._train_epoch_jit.lower(state).compile()
-        algo._evaluate_jit.lower(params, key).compile()
+    seconds = algo.compile(state, parallel=mode == "parallel")
     return {
         "preset": preset_name,
         "seeds": seeds,
         "mode": mode,
-        "seconds": time.perf_counter() - t0,
+        "seconds": seconds,
         "backend": jax.default_backend(),
         "device": str(jax.devices()[0]),
     }

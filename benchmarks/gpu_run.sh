@@ -32,8 +32,8 @@ pack() {
   ) 9> /tmp/gpu_run.pack.lock
 }
 # Packed on exit, after every run, and every PACK_EVERY seconds while a part runs: a call cut
-# off at its time limit, or whose machine is taken back, gets no EXIT trap (session I lost a
-# 470 s call's results that way).
+# off at its time limit gets no EXIT trap, but its $OUT still comes back. (A machine taken back
+# mid-call returns nothing at all, packed or not: sessions I and K.)
 ( while sleep "${PACK_EVERY:-20}"; do pack; done ) &
 packer=$!
 trap 'kill $packer 2>/dev/null; pack' EXIT

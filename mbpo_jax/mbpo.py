@@ -285,15 +285,20 @@ class MBPO:
     def _train_epoch_jit(self):
         return jax.jit(self._train_epoch, donate_argnums=0)
 
-    def compile(self, state: TrainState) -> float:
+    def compile(self, state: TrainState, parallel: bool = True) -> float:
         """Compiles the epoch and the evaluation for `state`'s shapes, the two side by side.
 
         XLA compiles a program mostly on one thread and releases the GIL while it does, so the
         two programs compile in parallel threads (`hopper-cpu-quick`, 1 seed, 2 CPU cores:
-        144 s one after the other, 105 s together, tracing included; benchmarks/RESULTS.md,
-        `benchmarks/compile_ahead.py`). Later `train_epoch`
+        0.73-0.87x the time of one after the other over three probes, e.g. 144 against 105 s;
+        benchmarks/RESULTS.md, `benchmarks/compile_ahead.py`). Later `train_epoch`
         and `evaluate` calls whose arguments have these shapes run the executables built here
         (the same programs jit would build); calls with other shapes still go through jit.
+
+        Args:
+            state: a train state, or its `jax.eval_shape` (only shapes and dtypes are used).
+            parallel: False compiles the two programs one after the other (the benchmark's
+                baseline).
 
         Returns:
             Seconds spent tracing and compiling.
@@ -305,7 +310,7 @@ class MBPO:
             _signature("epoch", state): self._train_epoch_jit.lower(state),
             _signature("evaluate", params, key): self._evaluate_jit.lower(params, key),
         }
-        with ThreadPoolExecutor(len(lowered)) as pool:
+        with ThreadPoolExecutor(len(lowered) if parallel else 1) as pool:
             compiled = list(pool.map(lambda program: program.compile(), lowered.values()))
         self._executables.update(zip(lowered, compiled, strict=True))
         return time.perf_counter() - t0

@@ -283,8 +283,8 @@ def _packed(out: Path) -> set[str]:
 
 
 def test_gpu_run_packs_results_while_a_part_runs_so_a_killed_call_keeps_them(tmp_path):
-    # A call stopped at its limit, or whose machine is taken back, is killed outright: no EXIT
-    # trap runs, so only the periodic pack can save what the part has written so far.
+    # A call stopped at its limit is killed outright: no EXIT trap runs, so only the periodic
+    # pack can save what the part has written so far.
     proc = _gpu_run(tmp_path, "echo 1 > $RES/row.json; sleep 120", PACK_EVERY="1")
     try:
         deadline = time.monotonic() + 60
