@@ -92,10 +92,13 @@ run_part() {
   profile)
     # issue 7: the per-seed-count profile (one exploration epoch, two timed epochs per count:
     # the first learning epoch's fits start from scratch and run longer, see RESULTS.md)
-    # PRESET: another MBPO preset (e.g. hopper-vec)
+    # PRESET: another MBPO preset (e.g. hopper-vec); PROF_SET: one more override (e.g.
+    # 'physics=solver 4:1'); PROF_TAG: suffix of the output name, so two profiles in one call
+    # (a variant and its baseline) keep both files
     timeout "${PROF_S:-300}" python3 benchmarks/profile_epoch.py --preset "${PRESET:-hopper}" \
       --seeds "${SEEDS:-1,8}" --epochs 2 --set init_exploration_steps=1000 \
-      --out "$RES/profile.json" 2>&1 | grep -v warp | tail -8
+      ${PROF_SET:+--set "$PROF_SET"} --out "$RES/profile${PROF_TAG:-}.json" 2>&1 \
+      | grep -v warp | tail -8
     ;;
   memory)
     # issue 7: the fused epoch's memory from the card's compiler (compile only, nothing runs)

@@ -111,12 +111,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
         explore_epochs = -(-cfg.init_exploration_steps // cfg.steps_per_epoch)
         for _ in range(explore_epochs):
             state, _ = fn(state)
-        epoch_s = []
+        epoch_s, fit_epochs = [], []
         for _ in range(args.epochs):
             t = time.perf_counter()
             state, m = fn(state)
             jax.block_until_ready(m)
             epoch_s.append(time.perf_counter() - t)
+            # per seed, the mean over the epoch's fits: under the seed vmap every fit's while
+            # loop runs as many epochs as its slowest seed, so the max is what the card pays
+            fit_epochs.append([float(e) for e in jax.device_get(m["model/epochs"])])
         split = algo.epoch_time_split(algo.profile_components(state))
         floor = floors(algo, state)
         floor_epoch = {
@@ -131,6 +134,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             "compile_s": compile_s,
             "epoch_s": min(epoch_s),
             "epoch_s_all": epoch_s,
+            "fit_epochs": fit_epochs,
             "split_s": split,
             "floor_s": floor_epoch,
             "peak_gib": peak_memory_gib(),
@@ -142,12 +146,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
         del state, fn, algo
     # "epoch s" is the fastest timed epoch, "1st" the first learning epoch: its fits start
     # from an untrained ensemble and run longer, so it alone overstates the epoch
-    cols = ["S", "epoch s", "1st", "env", "(floor)", "fit", "rollout", "(floor)", "sac", "(floor)"]
+    # "fit ep": fit epochs of the slowest seed in the last timed epoch (what the vmap runs)
+    cols = ["S", "epoch s", "1st", "env", "(floor)", "fit", "fit ep", "rollout", "(floor)"]
+    cols += ["sac", "(floor)"]
     print("\n" + " ".join(f"{c:>8}" for c in [*cols, "GB"]))
     for r in rows:
         s, f = r["split_s"], r["floor_s"]
         vals = [r["epoch_s"], r["epoch_s_all"][0], s["env"], f["env"], s["model_fit"]]
-        vals += [s["rollout"], f["rollout"]]
+        vals += [max(r["fit_epochs"][-1]), s["rollout"], f["rollout"]]
         vals += [s["sac"], f["sac"], r["peak_gib"] or 0.0]
         print(f"{r['seeds']:>8} " + " ".join(f"{v:8.2f}" for v in vals))
     return rows

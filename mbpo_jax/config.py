@@ -276,8 +276,9 @@ def _hopper_vec() -> MBPOConfig:
     # MBPO Hopper with each seed's 1000 transitions per epoch from 10 environments in 100
     # vectorised steps, each followed by 10 x G = 200 SAC updates (still G per transition), for
     # the same 4 fits and rollouts per epoch. On the GPU the small-batch env step costs about the
-    # same at 4 or 40 environments, so the epoch's env time should drop by about 10x (issue 7;
-    # predicted, not yet measured on the card; benchmarks/RESULTS.md, "Still to run").
+    # same at 4 or 40 environments, so the epoch's env time drops about 10x: 1.52 s at 8 seeds
+    # on an H100 against 10.74 s at 4 with one env each (issue 7; benchmarks/RESULTS.md,
+    # session M). Its 125k-step learning curve is still to be run on the card.
     return dataclasses.replace(_hopper(), num_envs=10)
 
 
