@@ -117,8 +117,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
             state, m = fn(state)
             jax.block_until_ready(m)
             epoch_s.append(time.perf_counter() - t)
-            # per seed, the mean over the epoch's fits: under the seed vmap every fit's while
-            # loop runs as many epochs as its slowest seed, so the max is what the card pays
+            # per seed, the mean over the epoch's fits: under the seed vmap each fit's while
+            # loop runs its slowest seed's epochs, so a spread across seeds is paid for in idle
+            # seeds
             fit_epochs.append([float(e) for e in jax.device_get(m["model/epochs"])])
         split = algo.epoch_time_split(algo.profile_components(state))
         floor = floors(algo, state)
@@ -146,7 +147,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         del state, fn, algo
     # "epoch s" is the fastest timed epoch, "1st" the first learning epoch: its fits start
     # from an untrained ensemble and run longer, so it alone overstates the epoch
-    # "fit ep": fit epochs of the slowest seed in the last timed epoch (what the vmap runs)
+    # "fit ep": the largest per-seed mean of fit epochs in the last timed epoch
     cols = ["S", "epoch s", "1st", "env", "(floor)", "fit", "fit ep", "rollout", "(floor)"]
     cols += ["sac", "(floor)"]
     print("\n" + " ".join(f"{c:>8}" for c in [*cols, "GB"]))
