@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             # per seed, the mean over the epoch's fits: under the seed vmap each fit's while
             # loop runs its slowest seed's epochs, so a spread across seeds is paid for in idle
             # seeds
-            fit_epochs.append([float(e) for e in jax.device_get(m["model/epochs"])])
+            fit_epochs.append(jax.device_get(m["model/epochs"]).tolist())
         split = algo.epoch_time_split(algo.profile_components(state))
         floor = floors(algo, state)
         floor_epoch = {

@@ -17,6 +17,8 @@ import jax
 import numpy as np
 import pytest
 
+from mbpo_jax.config import preset
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -157,9 +159,10 @@ def test_profile_epoch_times_several_epochs_and_writes_each_seed_count(tmp_path,
     assert row == json.loads(json.dumps(rows[0]))
     # the reported epoch is the fastest of the timed ones, not the first (whose fit starts cold)
     assert len(row["epoch_s_all"]) == 2 and row["epoch_s"] == min(row["epoch_s_all"])
-    # fit epochs per timed epoch and seed, within the ensemble's cap (point mass: 30)
+    # fit epochs per timed epoch and seed, within the ensemble's cap
+    cap = preset("point_mass").ensemble.max_epochs
     assert [len(e) for e in row["fit_epochs"]] == [1, 1]
-    assert all(1 <= e <= 30 for e in row["fit_epochs"][-1])
+    assert all(1 <= e <= cap for e in row["fit_epochs"][-1])
     assert set(row["split_s"]) == {"env", "model_fit", "rollout", "sac"}
     assert all(v > 0 for v in [*row["split_s"].values(), *row["floor_s"].values()])
     assert "1st" in capsys.readouterr().out
