@@ -21,8 +21,8 @@ The deterministic variant (`probabilistic=False`; Nagabandi et al. 2018, eq. 3, 
 regresses the normalised targets by mean-squared error and has no log-variance head.
 
 `fit` trains on a `ReplayBuffer` whose size is traced: random holdout split (ratio, cap), input
-and target normalisers refit on the training split, shuffled minibatch epochs with one
-permutation per member (optionally over a per-member bootstrap resample), per-member early
+and target normalisers refit on the training split, shuffled minibatch epochs in a fresh order
+per member and epoch (optionally over a per-member bootstrap resample), per-member early
 stopping on the holdout MSE with a best snapshot per member, and an epoch cap, all in
 `lax.while_loop`s whose trip counts depend on the traced size, so the cost grows with the data
 and the program never changes. Elites are the `num_elites` members with the lowest holdout MSE
@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from mbpo_jax import normalizer
+from mbpo_jax import normalizer, shuffle
 from mbpo_jax.normalizer import NormalizerState
 from mbpo_jax.replay import ReplayBuffer
 
@@ -470,10 +470,11 @@ class DynamicsEnsemble:
            holdout_ratio), max_holdout) holdout rows, the rest train. If n_hold = 0 the
            holdout MSE is measured on (up to H) training rows instead.
         2. Input and target normalisers refit on the training split.
-        3. Epochs: each member draws its own permutation of the training rows (of its
-           bootstrap resample if `bootstrap`), minibatches of `batch_size` rows (the last one
-           partial, masked) -> one Adam step per minibatch for all members at once, taken
-           `steps_per_trip` at a time.
+        3. Epochs: each member visits its training rows (its bootstrap resample if
+           `bootstrap`) in its own random order, a fresh one every epoch (an affine bijection
+           over the holdout split's uniform shuffle, `mbpo_jax/shuffle.py`), in minibatches of
+           `batch_size` rows (the last one partial, masked) -> one Adam step per minibatch for
+           all members at once, taken `steps_per_trip` at a time.
         4. After each epoch, holdout MSE per member (normalised targets, all T dims). A member
            whose MSE improved by more than `improvement_threshold` relative to its best keeps a
            snapshot; after `patience` epochs without such an improvement it stops training.
@@ -484,8 +485,7 @@ class DynamicsEnsemble:
 
         The loops are `lax.while_loop`s over traced trip counts (epochs, ceil(n_train /
         batch_size / steps_per_trip) trips of minibatches): compute scales with the current
-        size. Only the per-epoch permutation is a sort over the full capacity (M * C log C,
-        negligible next to the network passes).
+        size. Only the holdout split sorts the full capacity C, once per fit; an epoch costs O(M * batch_size) index work per minibatch.
 
         Args:
             state: current EnsembleState.
@@ -505,6 +505,8 @@ class DynamicsEnsemble:
         c = self.config
         m_count, bs = c.num_members, c.batch_size
         cap = buffer.capacity
+        if cap >= 2**30:
+            raise ValueError(f"fit needs a buffer capacity below 2**30 rows, got {cap}")
         size = jnp.asarray(buffer.size, jnp.int32)
         data = buffer.data
         x = self.inputs(data.obs, data.action)  # [C, I]
@@ -544,44 +546,41 @@ class DynamicsEnsemble:
             pool = jnp.broadcast_to(train_idx, (m_count, cap))
         n_batches = (n_train + bs - 1) // bs
 
-        def epoch_indices(k):
-            u = jax.random.uniform(k, (m_count, cap))
-            u = jnp.where(train_valid[None, :], u, 2.0)
-            order = jnp.argsort(u, axis=1)
-            idx = jnp.take_along_axis(pool, order, axis=1)
-            # Padding so that no minibatch slice (the last, partial one and the idle ones of
-            # the last trip) ever clamps.
-            return jnp.pad(idx, ((0, 0), (0, spt * bs)))
+        # Per-member epoch orders (mbpo_jax/shuffle.py): the affine bijection j -> (a j + b)
+        # mod n_train over the pool, a fresh (a, b) per member and epoch, so no epoch sorts the
+        # capacity. The pool is already in uniform random order: `train_idx` comes from the
+        # holdout split's uniform permutation, a bootstrap pool is i.i.d. draws from it.
+        n_pos = jnp.maximum(n_train, 1)
 
         spt = c.steps_per_trip
         n_trips = (n_batches + spt - 1) // spt
 
         def run_epoch(params, opt_state, active, k):
-            idx = epoch_indices(k)
+            base, offsets, stride = shuffle.affine_orders(k, n_train, (m_count,), bs, cap + 1)
 
             def step(carry, b):
-                params, opt_state, loss_sum = carry
+                params, opt_state, loss_sum, base = carry
                 start = b * bs
-                bidx = jax.lax.dynamic_slice_in_dim(idx, start, bs, axis=1)  # [M, bs]
+                pos = (base[:, None] + offsets) % n_pos  # [M, bs]
+                bidx = jnp.take_along_axis(pool, pos, axis=1)  # [M, bs]
                 w = ((start + jnp.arange(bs)) < n_train).astype(jnp.float32)
                 real = b < n_batches  # steps past the epoch's last minibatch change nothing
                 params, opt_state, loss = self.sgd_step(
                     params, opt_state, active & real, xn[bidx], yn[bidx], w
                 )
-                return (params, opt_state, loss_sum + jnp.where(real, loss, 0.0)), None
+                carry = (params, opt_state, loss_sum + jnp.where(real, loss, 0.0))
+                return (*carry, (base + stride) % n_pos), None
 
             def cond(carry):
                 return carry[0] < n_trips
 
             def body(carry):
-                t, params, opt_state, loss_sum = carry
-                (params, opt_state, loss_sum), _ = jax.lax.scan(
-                    step, (params, opt_state, loss_sum), t * spt + jnp.arange(spt)
-                )
-                return t + 1, params, opt_state, loss_sum
+                t, *inner = carry
+                inner, _ = jax.lax.scan(step, tuple(inner), t * spt + jnp.arange(spt))
+                return t + 1, *inner
 
-            init = (jnp.int32(0), params, opt_state, jnp.zeros((m_count,), jnp.float32))
-            _, params, opt_state, loss_sum = jax.lax.while_loop(cond, body, init)
+            init = (jnp.int32(0), params, opt_state, jnp.zeros((m_count,), jnp.float32), base)
+            _, params, opt_state, loss_sum, _ = jax.lax.while_loop(cond, body, init)
             return params, opt_state, loss_sum / jnp.maximum(n_batches, 1).astype(jnp.float32)
 
         def cond(carry):
