@@ -485,7 +485,8 @@ class DynamicsEnsemble:
 
         The loops are `lax.while_loop`s over traced trip counts (epochs, ceil(n_train /
         batch_size / steps_per_trip) trips of minibatches): compute scales with the current
-        size. Only the holdout split sorts the full capacity C, once per fit; an epoch costs O(M * batch_size) index work per minibatch.
+        size. Only the holdout split sorts the full capacity C, once per fit; an epoch adds
+        O(M * batch_size) index work per minibatch.
 
         Args:
             state: current EnsembleState.
