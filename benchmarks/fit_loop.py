@@ -14,6 +14,11 @@ call); median of --repeats calls.
 
     python benchmarks/fit_loop.py --rows 20000 100000 --steps-per-trip 1 8 --seeds 1 4
     python benchmarks/fit_loop.py --rows 2000 --epochs 2 --steps-per-trip 1 8   # CPU check
+    python benchmarks/fit_loop.py --rows 2000 --capacity 125000 --steps-per-trip 1 --seeds 1 8
+
+With --capacity the buffer holds --rows valid rows of a larger capacity, as early in an MBPO
+run (D_env's capacity is the run's total steps): the cost that scales with the capacity, not
+with the data, shows up there.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from mbpo_jax.types import Transition
 OBS, ACT = 11, 3
 
 
-def _buffer(key, rows: int) -> replay.ReplayBuffer:
+def _buffer(key, rows: int, capacity: int = 0) -> replay.ReplayBuffer:
     k = jax.random.split(key, 4)
     data = Transition(
         obs=jax.random.normal(k[0], (rows, OBS)),
@@ -44,10 +49,12 @@ def _buffer(key, rows: int) -> replay.ReplayBuffer:
         terminal=jnp.zeros((rows,)),
     )
     example = jax.tree.map(lambda x: x[0], data)
-    return replay.insert(replay.init(example, rows), data)
+    return replay.insert(replay.init(example, max(rows, capacity)), data)
 
 
-def time_fit(rows: int, spt: int, seeds: int, epochs: int, repeats: int) -> dict:
+def time_fit(
+    rows: int, spt: int, seeds: int, epochs: int, repeats: int, capacity: int = 0
+) -> dict:
     # patience above the epoch cap: every member trains exactly `epochs` epochs
     cfg = dataclasses.replace(
         EnsembleConfig(), max_epochs=epochs, patience=epochs + 1, steps_per_trip=spt
@@ -55,7 +62,7 @@ def time_fit(rows: int, spt: int, seeds: int, epochs: int, repeats: int) -> dict
     model = DynamicsEnsemble(cfg, OBS, ACT)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     states = jax.jit(jax.vmap(model.init))(keys)
-    bufs = jax.jit(jax.vmap(lambda k: _buffer(k, rows)))(keys)
+    bufs = jax.jit(jax.vmap(lambda k: _buffer(k, rows, capacity)))(keys)
     fit = jax.jit(jax.vmap(model.fit))
     t0 = time.perf_counter()
     _, m = jax.block_until_ready(fit(states, bufs, keys))
@@ -70,6 +77,7 @@ def time_fit(rows: int, spt: int, seeds: int, epochs: int, repeats: int) -> dict
     s = statistics.median(times)
     return {
         "rows": rows,
+        "capacity": max(rows, capacity),
         "steps_per_trip": spt,
         "seeds": seeds,
         "epochs": int(m["epochs"][0]),
@@ -87,12 +95,19 @@ def main(argv=None):
     p.add_argument("--steps-per-trip", type=int, nargs="+", default=[1, 8])
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
     p.add_argument("--epochs", type=int, default=5)
+    p.add_argument(
+        "--capacity",
+        type=int,
+        default=0,
+        help="buffer capacity (default: each --rows value): a fit early in a run, rows << capacity",
+    )
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     dev = jax.devices()[0]
     print(
-        f"fit of 7 x 4x200, batch 256, {a.epochs} epochs; {dev.platform} "
+        f"fit of 7 x 4x200, batch 256, {a.epochs} epochs, capacity {a.capacity or 'rows'}; "
+        f"{dev.platform} "
         f"{getattr(dev, 'device_kind', '')}"
     )
     print(
@@ -103,7 +118,7 @@ def main(argv=None):
     for n in a.rows:
         for seeds in a.seeds:
             for spt in a.steps_per_trip:
-                r = time_fit(n, spt, seeds, a.epochs, a.repeats)
+                r = time_fit(n, spt, seeds, a.epochs, a.repeats, a.capacity)
                 rows.append(r)
                 print(
                     f"{n:8d} {seeds:5d} {spt:10d} {r['minibatch_steps']:6d} {r['fit_s']:7.3f} "

@@ -51,7 +51,8 @@ def test_brax_sac_runs_on_halfcheetah(monkeypatch):
     monkeypatch.setattr(
         jax, "device_put_replicated", brax_compat.device_put_replicated, raising=False
     )
-    env = envs.make("halfcheetah")
+    # "fast" physics: the same interface at a fraction of the compile time (fewer solver bodies)
+    env = envs.make("halfcheetah", physics="fast")
     metrics_seen = []
     train = functools.partial(
         sac.train,
