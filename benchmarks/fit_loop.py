@@ -52,9 +52,7 @@ def _buffer(key, rows: int, capacity: int = 0) -> replay.ReplayBuffer:
     return replay.insert(replay.init(example, max(rows, capacity)), data)
 
 
-def time_fit(
-    rows: int, spt: int, seeds: int, epochs: int, repeats: int, capacity: int = 0
-) -> dict:
+def time_fit(rows: int, spt: int, seeds: int, epochs: int, repeats: int, capacity: int = 0) -> dict:
     # patience above the epoch cap: every member trains exactly `epochs` epochs
     cfg = dataclasses.replace(
         EnsembleConfig(), max_epochs=epochs, patience=epochs + 1, steps_per_trip=spt

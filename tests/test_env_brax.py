@@ -1,11 +1,12 @@
 """Brax accepts the MJX environments unchanged: its training wrappers and its SAC agent.
 
-Cost note: every MJX step compile costs ~15-40 s on the 2-core CI CPU and `sac.train` compiles
-the env step three times (prefill, training epoch, evaluator). So the wrappers are checked on
-every env by *tracing* (`jax.eval_shape`, which runs Brax's wrapper code on abstract values
-without an XLA compile), and `sac.train` runs end to end on one env, HalfCheetah, whose Euler
-step is the cheapest to compile. Hopper and the flip task only differ from it in the
-observation/reward code, which the tracing check and tests/test_hopper.py cover.
+Cost note: every MJX step compile costs 15-80 s on the 2-core CI CPU and `sac.train` compiles
+the env step three times (prefill, training epoch, evaluator): on HalfCheetah it took 164 s of
+a cold CI run, the slowest test of the suite. So the MJX environments go through Brax's
+training wrappers by *tracing* (`jax.eval_shape` runs the wrapper code on abstract values
+without an XLA compile), their compiled steps are checked in their own test files, and
+`sac.train` runs end to end on the pure-JAX point mass, which is the same `brax.envs.Env`
+interface and the same version-skew patch at a few seconds of compile.
 """
 
 from __future__ import annotations
@@ -46,13 +47,12 @@ def test_brax_registry_builds_our_envs():
         assert isinstance(env, envs.MjxEnv)
 
 
-def test_brax_sac_runs_on_halfcheetah(monkeypatch):
+def test_brax_sac_trains_end_to_end(monkeypatch):
     # brax/jax version skew, not an env issue: patched for this test only
     monkeypatch.setattr(
         jax, "device_put_replicated", brax_compat.device_put_replicated, raising=False
     )
-    # "fast" physics: the same interface at a fraction of the compile time (fewer solver bodies)
-    env = envs.make("halfcheetah", physics="fast")
+    env = envs.make("point_mass", dim=2)
     metrics_seen = []
     train = functools.partial(
         sac.train,

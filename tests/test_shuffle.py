@@ -28,7 +28,8 @@ def test_gcd_matches_math_gcd_including_worst_case_inputs():
 
 @pytest.mark.parametrize("n", [2, 12, 97, 360, 30_030, 131_072])
 def test_random_units_are_units_and_uniform(n):
-    a = np.asarray(shuffle.random_units(jax.random.PRNGKey(n), jnp.int32(n), (4000,), 200_000))
+    units = jax.jit(shuffle.random_units, static_argnums=(2, 3))
+    a = np.asarray(units(jax.random.PRNGKey(n), jnp.int32(n), (4000,), 200_000))
     assert a.dtype == np.int32
     assert ((a >= 1) & (a < n)).all()
     assert all(math.gcd(int(v), n) == 1 for v in a)
@@ -45,14 +46,16 @@ def test_random_units_of_one_is_zero():
 def test_multiples_mod_matches_int64_products():
     n = 2**29 + 11  # products i * a overflow int32 here; prefix sums must not
     a = np.array([1, 12_345_677, n - 1, 2**28], np.int64)
-    got = np.asarray(shuffle.multiples_mod(jnp.asarray(a, jnp.int32), jnp.int32(n), 300))
+    multiples = jax.jit(shuffle.multiples_mod, static_argnums=2)
+    got = np.asarray(multiples(jnp.asarray(a, jnp.int32), jnp.int32(n), 300))
     want = (np.arange(301)[None, :] * a[:, None]) % n
     np.testing.assert_array_equal(got, want)
 
 
 def _epoch_positions(key, n, bs, members):
     """The positions `fit` visits in one epoch, minibatch by minibatch: int [M, k * bs]."""
-    base, offsets, stride = map(np.asarray, shuffle.affine_orders(key, n, (members,), bs, 10**6))
+    orders = jax.jit(shuffle.affine_orders, static_argnums=(2, 3, 4))
+    base, offsets, stride = map(np.asarray, orders(key, n, (members,), bs, 10**6))
     pos = []
     for _ in range(-(-n // bs)):
         pos.append((base[:, None] + offsets) % n)
