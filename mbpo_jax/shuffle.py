@@ -13,11 +13,13 @@ position
 
 with a_e a uniform random unit mod n (gcd(a_e, n) = 1, so j -> p_e(j) is a bijection of
 0..n-1) and b_e uniform in [0, n). Every epoch still visits every valid row exactly once, and
-since `pi` is uniform the rows of a minibatch are a uniform random set in every epoch. A pair
-of rows at distance d in `pi` falls into one minibatch of epoch e when a_e^-1 d mod n is within
-a batch length, which for a uniform unit a_e happens with the same probability as under a
-fresh uniform shuffle, independently across epochs. The cost per minibatch is O(batch) integer
-work instead of a share of an O(C log C) sort.
+since `pi` is uniform the rows of a minibatch are a uniform random set in every epoch. Two rows
+at distance d in `pi` share a minibatch of epoch e when a_e^-1 d mod n lands within a batch
+length of 0; over a uniform unit a_e and offset b_e that has about the probability it has
+under a fresh uniform shuffle, independently across epochs (tests/test_shuffle.py measures
+it). Not exactly: a_e^-1 d is a multiple of gcd(d, n), so rows whose distance shares a factor
+of at least the batch length with n never meet within one fit; `pi` is redrawn every fit. The
+cost per minibatch is O(batch) integer work instead of a share of an O(C log C) sort.
 
 All arithmetic stays in int32 without overflow: products a * j are never formed; offsets are
 prefix sums mod n (each partial sum < 2n), which needs n < 2^30.

@@ -83,3 +83,6 @@ def test_minibatch_pairs_change_between_epochs_as_under_a_fresh_shuffle():
     sd = math.sqrt(epochs * p * (1 - p))
     for d, count in together.items():
         assert abs(count - epochs * p) < 5 * sd, (d, count, epochs * p)
+    # The documented exception: a distance sharing a factor >= bs with n (512 = n / 2) stays
+    # a multiple of 512 under every unit, so those two rows never meet within one fit.
+    assert not (batch_of[:, 0] == batch_of[:, 512]).any()
