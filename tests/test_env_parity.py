@@ -41,11 +41,16 @@ def case(request):
     return GymnasiumPair(request.param)
 
 
-@pytest.mark.parametrize("physics", ["fast", "solver 4:1"])
-@pytest.mark.parametrize("name", ["hopper", "halfcheetah"])
+@pytest.mark.parametrize(
+    "name,physics",
+    [("hopper", "fast"), ("halfcheetah", "fast"), ("halfcheetah", "solver 4:1")],
+)
 def test_fast_physics_one_step_matches_gymnasium(name, physics):
     # `physics="fast"` (the training presets' setting) and the cheaper line search that is its
-    # candidate replacement (RESULTS.md) must keep the one-step fidelity
+    # candidate replacement (RESULTS.md) must keep the one-step fidelity. The candidate runs
+    # here on HalfCheetah only: its Hopper compile cost 63 s of a cold CI run, and its Hopper
+    # fidelity is `benchmarks/solver_fidelity.py`'s (RESULTS.md), to be rerun before any preset
+    # adopts it.
     test_one_step_matches_gymnasium(GymnasiumPair(name, physics=physics))
 
 
