@@ -216,11 +216,13 @@ def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path)
     bench = _load("fit_loop")
     out = tmp_path / "fit.json"
     args = ["--rows", "600", "--epochs", "1", "--steps-per-trip", "1", "3", "--repeats", "1"]
-    bench.main([*args, "--out", str(out)])
+    bench.main([*args, "--capacity", "2000", "--out", str(out)])
     rows = json.loads(out.read_text())["rows"]
     assert [r["steps_per_trip"] for r in rows] == [1, 3]
-    # 600 rows, 20% holdout: 480 training rows in minibatches of 256 -> 2 steps an epoch
+    # 600 valid rows of 2,000, 20% holdout: 480 training rows in minibatches of 256 -> 2 steps
+    # an epoch; the empty capacity adds none
     assert all(r["minibatch_steps"] == 2 and r["epochs"] == 1 for r in rows)
+    assert all(r["capacity"] == 2000 for r in rows)
     assert all(r["ms_per_step"] > 0 for r in rows)
 
 
