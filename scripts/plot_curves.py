@@ -6,6 +6,11 @@ standard deviation across seeds. Records without an evaluation are skipped.
 
     python -m scripts.plot_curves runs/hopper runs/pets_ohob --out curves.png
     python -m scripts.plot_curves runs/hopper --summary        # the table only, no figure
+    python -m scripts.plot_curves runs/hopper --summary --timing   # and where the time went
+
+`--timing` adds a wall-clock table per run from the records' `time/*` fields: compile, the
+epochs, the evaluations, their total, the mean epoch in the first and last quarter of the
+epochs run (the fits grow with D_env), and the model fit's epochs in those quarters.
 """
 
 from __future__ import annotations
@@ -61,6 +66,38 @@ def summary(label: str, steps: np.ndarray, returns: np.ndarray) -> str:
     )
 
 
+def _records(path: str) -> list[dict]:
+    file = os.path.join(path, "metrics.jsonl") if os.path.isdir(path) else path
+    with open(file) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def timing(label: str, records: list[dict]) -> str:
+    """One Markdown row of where a run's wall-clock went (seconds; see the module docstring).
+
+    Raises:
+        ValueError: no record carries `time/epoch`.
+    """
+    epochs = [r for r in records if "time/epoch" in r]
+    if not epochs:
+        raise ValueError(f"{label}: no records with time/epoch")
+    compile_s = sum(r.get("time/compile", 0.0) for r in records)
+    epoch_s = float(sum(r["time/epoch"] for r in epochs))
+    eval_s = float(sum(r.get("time/eval", 0.0) for r in records))
+    q = max(1, len(epochs) // 4)
+
+    def quarter(rs: list[dict]) -> str:
+        secs = np.mean([r["time/epoch"] for r in rs])
+        fits = [np.mean(r["model/epochs"]) for r in rs if "model/epochs" in r]
+        return f"{secs:.2f}" + (f" ({np.mean(fits):.1f})" if fits else "")
+
+    return (
+        f"| {label} | {len(epochs)} | {epochs[-1].get('env_steps', '')} | {compile_s:.1f} "
+        f"| {epoch_s:.1f} | {eval_s:.1f} | {compile_s + epoch_s + eval_s:.1f} "
+        f"| {quarter(epochs[:q])} | {quarter(epochs[-q:])} |"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="plot_curves", description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", help="run directories or metrics.jsonl files")
@@ -68,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="curves.png", help="figure file (png, pdf, svg)")
     p.add_argument("--title", default="")
     p.add_argument("--summary", action="store_true", help="print the table only")
+    p.add_argument("--timing", action="store_true", help="add the wall-clock table")
     args = p.parse_args(argv)
     labels = args.labels or args.runs
     if len(labels) != len(args.runs):
@@ -81,6 +119,19 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|")
     for label, (steps, returns) in zip(labels, curves, strict=True):
         print(summary(label, steps, returns))
+    if args.timing:
+        print()
+        print(
+            "| run | epochs | env steps | compile s | epochs s | evals s | total s "
+            "| s/epoch, first quarter (fit epochs) | last quarter (fit epochs) |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|")
+        try:
+            for label, run in zip(labels, args.runs, strict=True):
+                print(timing(label, _records(run)))
+        except ValueError as e:
+            print(f"plot_curves: {e}", file=sys.stderr)
+            return 2
     if args.summary:
         return 0
 

@@ -42,3 +42,24 @@ def test_errors_name_the_problem(tmp_path, capsys):
     (tmp_path / "metrics.jsonl").write_text('{"env_steps": 1}\n{broken\n')
     with pytest.raises(ValueError, match=r"metrics.jsonl:2: not JSON"):
         plot_curves.load_curve(str(tmp_path))
+
+
+def test_timing_sums_the_run_and_its_quarters(tmp_path, capsys):
+    records = [
+        {"epoch": e, "env_steps": 1000 * e, "time/epoch": float(e), "model/epochs": [e, 3 * e]}
+        for e in range(1, 9)
+    ]
+    records[0]["time/compile"] = 100.0
+    records[3]["time/eval"] = 2.5
+    records[7]["time/eval"] = 1.5
+    records[7]["eval/return_mean"] = [10.0, 20.0]
+    _write(tmp_path / "metrics.jsonl", records)
+    row = plot_curves.timing("run", plot_curves._records(str(tmp_path)))
+    # epochs 1..8 sum to 36; total 100 + 36 + 4; quarters of 2 epochs: mean of 1, 2 and of
+    # 7, 8, fit epochs the mean over seeds then epochs (2e)
+    assert row == "| run | 8 | 8000 | 100.0 | 36.0 | 4.0 | 140.0 | 1.50 (3.0) | 7.50 (15.0) |"
+    assert plot_curves.main([str(tmp_path), "--labels", "run", "--summary", "--timing"]) == 0
+    assert row in capsys.readouterr().out
+    _write(tmp_path / "metrics.jsonl", [{"env_steps": 1, "eval/return_mean": [1.0]}])
+    assert plot_curves.main([str(tmp_path), "--summary", "--timing"]) == 2
+    assert "no records with time/epoch" in capsys.readouterr().err
