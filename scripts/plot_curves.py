@@ -23,6 +23,31 @@ import sys
 import numpy as np
 
 
+def read_records(path: str) -> list[dict]:
+    """Reads one run's metrics.jsonl records.
+
+    Args:
+        path: a run directory holding metrics.jsonl, or the file itself.
+
+    Raises:
+        FileNotFoundError: no metrics.jsonl at `path`.
+        ValueError: a malformed line (its number named).
+    """
+    file = os.path.join(path, "metrics.jsonl") if os.path.isdir(path) else path
+    if not os.path.isfile(file):
+        raise FileNotFoundError(f"{path}: no metrics.jsonl")
+    records = []
+    with open(file) as f:
+        for number, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{file}:{number}: not JSON ({e.msg})") from e
+    return records
+
+
 def load_curve(path: str) -> tuple[np.ndarray, np.ndarray]:
     """Reads one run's evaluation curve.
 
@@ -36,24 +61,12 @@ def load_curve(path: str) -> tuple[np.ndarray, np.ndarray]:
         FileNotFoundError: no metrics.jsonl at `path`.
         ValueError: the file holds no evaluation record or a malformed line (its number named).
     """
-    file = os.path.join(path, "metrics.jsonl") if os.path.isdir(path) else path
-    if not os.path.isfile(file):
-        raise FileNotFoundError(f"{path}: no metrics.jsonl")
-    steps, returns = [], []
-    with open(file) as f:
-        for number, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{file}:{number}: not JSON ({e.msg})") from e
-            if "eval/return_mean" in record:
-                steps.append(record["env_steps"])
-                returns.append(np.atleast_1d(np.asarray(record["eval/return_mean"], float)))
-    if not steps:
-        raise ValueError(f"{file}: no evaluation records (eval/return_mean)")
-    return np.asarray(steps), np.stack(returns)
+    evaluated = [r for r in read_records(path) if "eval/return_mean" in r]
+    if not evaluated:
+        raise ValueError(f"{path}: no evaluation records (eval/return_mean)")
+    steps = np.asarray([r["env_steps"] for r in evaluated])
+    returns = [np.atleast_1d(np.asarray(r["eval/return_mean"], float)) for r in evaluated]
+    return steps, np.stack(returns)
 
 
 def summary(label: str, steps: np.ndarray, returns: np.ndarray) -> str:
@@ -64,12 +77,6 @@ def summary(label: str, steps: np.ndarray, returns: np.ndarray) -> str:
         f"| {label} | {steps[-1]} | {mean[-1]:.1f} +- {returns[-1].std():.1f} "
         f"| {returns.shape[1]} | {mean[best]:.1f} at {steps[best]} |"
     )
-
-
-def _records(path: str) -> list[dict]:
-    file = os.path.join(path, "metrics.jsonl") if os.path.isdir(path) else path
-    with open(file) as f:
-        return [json.loads(line) for line in f if line.strip()]
 
 
 def timing(label: str, records: list[dict]) -> str:
@@ -88,7 +95,8 @@ def timing(label: str, records: list[dict]) -> str:
 
     def quarter(rs: list[dict]) -> str:
         secs = np.mean([r["time/epoch"] for r in rs])
-        fits = [np.mean(r["model/epochs"]) for r in rs if "model/epochs" in r]
+        # epochs without a fit (the exploration ones) hold null fit metrics
+        fits = [np.mean(r["model/epochs"]) for r in rs if None not in r.get("model/epochs", [None])]
         return f"{secs:.2f}" + (f" ({np.mean(fits):.1f})" if fits else "")
 
     return (
@@ -128,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         print("|---|---|---|---|---|---|---|---|---|")
         try:
             for label, run in zip(labels, args.runs, strict=True):
-                print(timing(label, _records(run)))
+                print(timing(label, read_records(run)))
         except ValueError as e:
             print(f"plot_curves: {e}", file=sys.stderr)
             return 2

@@ -50,14 +50,16 @@ def test_timing_sums_the_run_and_its_quarters(tmp_path, capsys):
         for e in range(1, 9)
     ]
     records[0]["time/compile"] = 100.0
+    records[0]["model/epochs"] = [None, None]  # an exploration epoch: no fit, null metrics
     records[3]["time/eval"] = 2.5
     records[7]["time/eval"] = 1.5
     records[7]["eval/return_mean"] = [10.0, 20.0]
     _write(tmp_path / "metrics.jsonl", records)
-    row = plot_curves.timing("run", plot_curves._records(str(tmp_path)))
+    row = plot_curves.timing("run", plot_curves.read_records(str(tmp_path)))
     # epochs 1..8 sum to 36; total 100 + 36 + 4; quarters of 2 epochs: mean of 1, 2 and of
-    # 7, 8, fit epochs the mean over seeds then epochs (2e)
-    assert row == "| run | 8 | 8000 | 100.0 | 36.0 | 4.0 | 140.0 | 1.50 (3.0) | 7.50 (15.0) |"
+    # 7, 8; fit epochs the mean over seeds (2e), then over the epochs that fitted (only 2 in
+    # the first quarter)
+    assert row == "| run | 8 | 8000 | 100.0 | 36.0 | 4.0 | 140.0 | 1.50 (4.0) | 7.50 (15.0) |"
     assert plot_curves.main([str(tmp_path), "--labels", "run", "--summary", "--timing"]) == 0
     assert row in capsys.readouterr().out
     _write(tmp_path / "metrics.jsonl", [{"env_steps": 1, "eval/return_mean": [1.0]}])
