@@ -278,7 +278,8 @@ def _hopper_vec() -> MBPOConfig:
     # the same 4 fits and rollouts per epoch. On the GPU the small-batch env step costs about the
     # same at 4 or 40 environments, so the epoch's env time drops about 10x: 1.52 s at 8 seeds
     # on an H100 against 10.74 s at 4 with one env each (issue 7; benchmarks/RESULTS.md,
-    # session M). Its 125k-step learning curve is still to be run on the card.
+    # session M). Its curve is not worse than the 1-env preset's: 954 +- 732 at 25k and 2503 +-
+    # 1033 at 50k over 4 seeds (session P, to 64k); the 125k end point is still to be run.
     return dataclasses.replace(_hopper(), num_envs=10)
 
 
