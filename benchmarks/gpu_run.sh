@@ -36,7 +36,39 @@ pack() {
 # mid-call returns nothing at all, packed or not: sessions I and K.)
 ( while sleep "${PACK_EVERY:-20}"; do pack; done ) &
 packer=$!
-trap 'kill $packer 2>/dev/null; pack' EXIT
+trap 'kill $packer 2>/dev/null; pack; pack_cache' EXIT
+# COMPILE_CACHE=1: XLA's persistent compilation cache in $JAX_CACHE, seeded from a carried
+# $CACHE_SEED (an earlier call's $OUT/jax_cache.tgz, saved as .jax_cache/jax_cache.tgz and carried
+# beside .whl) and packed into $OUT/jax_cache.tgz whenever it has gained entries: once the
+# background run has compiled, and on exit. A proof run restarted in a later session, after its
+# machine was taken back, then skips most of the 121 s its compile took (session P). Off by
+# default, since the benchmarks time their compiles.
+JAX_CACHE=${JAX_CACHE:-/tmp/jax_cache}
+CACHE_SEED=${CACHE_SEED:-.jax_cache/jax_cache.tgz}
+if [ -n "${COMPILE_CACHE:-}" ]; then
+  export JAX_COMPILATION_CACHE_DIR=$JAX_CACHE
+  mkdir -p "$JAX_CACHE"
+  if [ -f "$CACHE_SEED" ]; then
+    tar xzf "$CACHE_SEED" -C "$JAX_CACHE" \
+      && echo "gpu_run.sh: compilation cache seeded ($(ls "$JAX_CACHE" | wc -l) entries)"
+  fi
+  ls "$JAX_CACHE" > "$JAX_CACHE.packed"  # what came in need not go back
+fi
+pack_cache() {  # the cache into $OUT if it gained entries and fits a file brought back (16 MiB)
+  [ -n "${COMPILE_CACHE:-}" ] || return 0
+  local listing size
+  listing=$(ls "$JAX_CACHE")
+  [ "$listing" != "$(cat "$JAX_CACHE.packed")" ] || return 0
+  echo "$listing" > "$JAX_CACHE.packed"
+  tar czf "$JAX_CACHE.tgz" -C "$JAX_CACHE" . || return 0
+  size=$(stat -c %s "$JAX_CACHE.tgz")
+  if [ "$size" -gt $((16 * 1024 * 1024)) ]; then
+    echo "gpu_run.sh: compilation cache is $size bytes, over the 16 MiB a file may bring back"
+  elif cp "$JAX_CACHE.tgz" "$OUT/jax_cache.tgz.part" \
+    && mv -f "$OUT/jax_cache.tgz.part" "$OUT/jax_cache.tgz"; then
+    echo "gpu_run.sh: compilation cache packed ($(wc -l <<< "$listing") entries, $size bytes)"
+  fi
+}
 nvidia-smi 2>/dev/null --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$RES/gpu.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" 2>&1 | grep -v warp
 part=${1:?usage: gpu_run.sh PART... (sac plan profile memory xla) | train_bg SECONDS ARGS | monitor SECONDS | "COMMAND"}
@@ -52,7 +84,9 @@ monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
     [ "$line" != "$last" ] && echo "$line" && last=$line
     # into $OUT at every poll: a call stopped by its time limit skips the EXIT trap
     cp "$RUN"/metrics.jsonl /tmp/hopper_train.log "$OUT"/ 2>/dev/null
+    grep -q "^mbpo-train: compiled" /tmp/hopper_train.log && pack_cache
   done
+  grep -q "^mbpo-train: compiled" /tmp/hopper_train.log 2>/dev/null && pack_cache
   cp "$RUN"/metrics.jsonl "$RUN"/config.json /tmp/hopper_train.log "$RES"/ 2>/dev/null
   cp "$RUN"/metrics.jsonl "$OUT"/ 2>/dev/null
   [ -f /tmp/hopper_run.rc ] && echo "run finished, rc $(cat /tmp/hopper_run.rc)"

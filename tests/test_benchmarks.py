@@ -310,3 +310,32 @@ def test_gpu_run_packs_on_exit_and_leaves_no_temporaries(tmp_path):
     out = tmp_path / "out"
     assert "last.json" in _packed(out)
     assert sorted(p.name for p in out.iterdir()) == ["results.tgz"]
+
+
+def _tar_names(path: Path) -> set[str]:
+    with tarfile.open(path) as tar:
+        return {Path(n).name for n in tar.getnames() if n not in (".", "./")}
+
+
+def test_gpu_run_compile_cache_is_seeded_from_the_carry_and_packed_when_it_grows(tmp_path):
+    # COMPILE_CACHE=1 points XLA's persistent cache at $JAX_CACHE, unpacks a carried seed into it
+    # and brings the cache back in $OUT only once it holds entries the seed did not.
+    seed_dir = tmp_path / "seed"
+    seed_dir.mkdir()
+    (seed_dir / "jit__train_epoch-old-cache").write_text("x")
+    seed = tmp_path / "jax_cache.tgz"
+    with tarfile.open(seed, "w:gz") as tar:
+        tar.add(seed_dir, arcname=".")
+    env = {"COMPILE_CACHE": "1", "JAX_CACHE": str(tmp_path / "cache"), "CACHE_SEED": str(seed)}
+    proc = _gpu_run(tmp_path, "ls $JAX_COMPILATION_CACHE_DIR > $RES/seen.txt", **env)
+    assert proc.wait(timeout=120) == 0
+    out = tmp_path / "out"
+    assert (tmp_path / "res" / "seen.txt").read_text().split() == ["jit__train_epoch-old-cache"]
+    assert not (out / "jax_cache.tgz").exists()  # nothing new: nothing to bring back
+    proc = _gpu_run(tmp_path, "touch $JAX_COMPILATION_CACHE_DIR/jit__evaluate-new-cache", **env)
+    assert proc.wait(timeout=120) == 0
+    assert _tar_names(out / "jax_cache.tgz") == {
+        "jit__train_epoch-old-cache",
+        "jit__evaluate-new-cache",
+    }
+    assert sorted(p.name for p in out.iterdir()) == ["jax_cache.tgz", "results.tgz"]
