@@ -1,3 +1,5 @@
+import gc
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,6 +31,12 @@ def test_round_trip_with_empty_leaves(tmp_path):
     assert step == 3 and int(got["step"]) == 7
 
 
+# Orbax reads a checkpoint's arrays as concurrent coroutines; when the damaged files make one
+# fail, it abandons the others mid-read, and Python reports each as an unraisable exception
+# when it is collected. Collecting them at the end of the test reports most of them here, where
+# this filter applies, rather than under whichever test comes next (a few still finish later on
+# orbax's threads). The CheckpointError itself is checked below.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_missing_mismatched_and_corrupt(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="does not exist"):
         checkpoint.restore(str(tmp_path / "nope"), _state())
@@ -45,3 +53,4 @@ def test_missing_mismatched_and_corrupt(tmp_path):
             f.write_bytes(b"garbage")
     with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
         checkpoint.restore(str(tmp_path / "a"), _state())
+    gc.collect()
