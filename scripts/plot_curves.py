@@ -7,6 +7,7 @@ standard deviation across seeds. Records without an evaluation are skipped.
     python -m scripts.plot_curves runs/hopper runs/pets_ohob --out curves.png
     python -m scripts.plot_curves runs/hopper --summary        # the table only, no figure
     python -m scripts.plot_curves runs/hopper --summary --timing   # and where the time went
+    python -m scripts.plot_curves runs/hopper --summary --evals    # and every evaluation
 
 `--timing` adds a wall-clock table per run from the records' `time/*` fields: compile, the
 epochs, the evaluations, their total, the mean epoch in the first and last quarter of the
@@ -79,6 +80,21 @@ def summary(label: str, steps: np.ndarray, returns: np.ndarray) -> str:
     )
 
 
+def evaluations(label: str, steps: np.ndarray, returns: np.ndarray) -> list[str]:
+    """Markdown rows, one per evaluation: each seed's return, then the mean +- std over seeds.
+
+    Args:
+        label: the run's name in the table.
+        steps: [T] env steps of the evaluations.
+        returns: [T, S] each seed's mean evaluation return.
+    """
+    return [
+        f"| {label} | {step} | {', '.join(f'{x:.1f}' for x in row)} "
+        f"| {row.mean():.1f} +- {row.std():.1f} |"
+        for step, row in zip(steps, returns, strict=True)
+    ]
+
+
 def timing(label: str, records: list[dict]) -> str:
     """One Markdown row of where a run's wall-clock went (seconds; see the module docstring).
 
@@ -114,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--title", default="")
     p.add_argument("--summary", action="store_true", help="print the table only")
     p.add_argument("--timing", action="store_true", help="add the wall-clock table")
+    p.add_argument("--evals", action="store_true", help="add every evaluation, seed by seed")
     args = p.parse_args(argv)
     labels = args.labels or args.runs
     if len(labels) != len(args.runs):
@@ -127,6 +144,12 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|")
     for label, (steps, returns) in zip(labels, curves, strict=True):
         print(summary(label, steps, returns))
+    if args.evals:
+        print()
+        print("| run | env steps | eval return per seed | mean +- std over seeds |")
+        print("|---|---|---|---|")
+        for label, (steps, returns) in zip(labels, curves, strict=True):
+            print("\n".join(evaluations(label, steps, returns)))
     if args.timing:
         print()
         print(

@@ -29,6 +29,23 @@ def test_curve_skips_unevaluated_records_and_keeps_seeds(tmp_path):
     assert "| 3000 | 7.0 +- 2.0 | 2 | 7.0 at 3000 |" in row
 
 
+def test_evaluations_list_every_point_seed_by_seed(tmp_path, capsys):
+    _write(
+        tmp_path / "metrics.jsonl",
+        [
+            {"env_steps": 1000, "eval/return_mean": [1.0, 3.0, 8.0]},
+            {"env_steps": 1500},
+            {"env_steps": 2000, "eval/return_mean": [6.0, 6.0, 0.0]},
+        ],
+    )
+    assert plot_curves.main([str(tmp_path), "--summary", "--evals", "--labels", "r"]) == 0
+    out = capsys.readouterr().out
+    # means 4 and 4; population stds sqrt(26/3) = 2.944 and sqrt(8) = 2.828
+    assert "| r | 1000 | 1.0, 3.0, 8.0 | 4.0 +- 2.9 |" in out
+    assert "| r | 2000 | 6.0, 6.0, 0.0 | 4.0 +- 2.8 |" in out
+    assert "1500" not in out
+
+
 def test_plot_is_written(tmp_path):
     _write(tmp_path / "metrics.jsonl", [{"env_steps": s, "eval/return_mean": [s]} for s in (1, 2)])
     out = tmp_path / "c.png"
