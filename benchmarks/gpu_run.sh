@@ -86,7 +86,6 @@ monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
     cp "$RUN"/metrics.jsonl /tmp/hopper_train.log "$OUT"/ 2>/dev/null
     grep -q "^mbpo-train: compiled" /tmp/hopper_train.log && pack_cache
   done
-  grep -q "^mbpo-train: compiled" /tmp/hopper_train.log 2>/dev/null && pack_cache
   cp "$RUN"/metrics.jsonl "$RUN"/config.json /tmp/hopper_train.log "$RES"/ 2>/dev/null
   cp "$RUN"/metrics.jsonl "$OUT"/ 2>/dev/null
   [ -f /tmp/hopper_run.rc ] && echo "run finished, rc $(cat /tmp/hopper_run.rc)"
