@@ -42,7 +42,8 @@ trap 'kill $packer 2>/dev/null; pack; pack_cache' EXIT
 # beside .whl) and packed into $OUT/jax_cache.tgz whenever it has gained entries: once the
 # background run has compiled, and on exit. A proof run restarted in a later session, after its
 # machine was taken back, then skips most of the 121 s its compile took (session P). Off by
-# default, since the benchmarks time their compiles.
+# default, since the benchmarks time their compiles. With UNTIL_CACHED=1, `train_bg` returns once
+# the cache is packed: the call that seeds it pays for the compile only.
 JAX_CACHE=${JAX_CACHE:-/tmp/jax_cache}
 CACHE_SEED=${CACHE_SEED:-.jax_cache/jax_cache.tgz}
 if [ -n "${COMPILE_CACHE:-}" ]; then
@@ -84,7 +85,11 @@ monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
     [ "$line" != "$last" ] && echo "$line" && last=$line
     # into $OUT at every poll: a call stopped by its time limit skips the EXIT trap
     cp "$RUN"/metrics.jsonl /tmp/hopper_train.log "$OUT"/ 2>/dev/null
-    grep -q "^mbpo-train: compiled" /tmp/hopper_train.log && pack_cache
+    if grep -q "^mbpo-train: compiled" /tmp/hopper_train.log; then
+      pack_cache
+      # UNTIL_CACHED=1: a call that only seeds the cache for a later session ends here
+      [ -n "${UNTIL_CACHED:-}" ] && [ -f "$OUT/jax_cache.tgz" ] && echo "cache packed; done" && break
+    fi
   done
   cp "$RUN"/metrics.jsonl "$RUN"/config.json /tmp/hopper_train.log "$RES"/ 2>/dev/null
   cp "$RUN"/metrics.jsonl "$OUT"/ 2>/dev/null
