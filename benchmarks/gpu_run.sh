@@ -87,8 +87,9 @@ monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
     cp "$RUN"/metrics.jsonl /tmp/hopper_train.log "$OUT"/ 2>/dev/null
     if grep -q "^mbpo-train: compiled" /tmp/hopper_train.log; then
       pack_cache
-      # UNTIL_CACHED=1: a call that only seeds the cache for a later session ends here
-      [ -n "${UNTIL_CACHED:-}" ] && [ -f "$OUT/jax_cache.tgz" ] && echo "cache packed; done" && break
+      # UNTIL_CACHED=1: a call that only seeds the cache for a later session ends here, also when
+      # nothing was packed (a seed that held every program, or a cache over the size limit)
+      [ -n "${UNTIL_CACHED:-}" ] && echo "gpu_run.sh: compiled; UNTIL_CACHED stops here" && break
     fi
   done
   cp "$RUN"/metrics.jsonl "$RUN"/config.json /tmp/hopper_train.log "$RES"/ 2>/dev/null
