@@ -1,6 +1,7 @@
 """scripts.plot_curves: reading metrics.jsonl, the summary figures, clear errors."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -82,3 +83,28 @@ def test_timing_sums_the_run_and_its_quarters(tmp_path, capsys):
     _write(tmp_path / "metrics.jsonl", [{"env_steps": 1, "eval/return_mean": [1.0]}])
     assert plot_curves.main([str(tmp_path), "--summary", "--timing"]) == 2
     assert "no records with time/epoch" in capsys.readouterr().err
+
+
+PROOF_RUN = "benchmarks/runs/hopper_vec_4seeds_125k_session_s"
+
+
+def test_committed_proof_run_gives_the_quoted_figures(capsys):
+    """README.md and RESULTS.md quote this run; recompute its figures from the raw records."""
+    root = os.path.join(os.path.dirname(__file__), os.pardir)
+    run = os.path.join(root, PROOF_RUN)
+    with open(os.path.join(run, "config.json")) as f:
+        config = json.load(f)
+    assert (config["total_steps"], config["num_envs"], config["run"]["seeds"]) == (
+        125_000,
+        10,
+        [0, 1, 2, 3],
+    )
+    with open(os.path.join(run, "metrics.jsonl")) as f:
+        records = [json.loads(line) for line in f]
+    assert [r["epoch"] for r in records] == list(range(1, 126))
+    last = np.asarray(records[-1]["eval/return_mean"])
+    assert records[-1]["env_steps"] == 125_000
+    # population std over the 4 seeds' means, as the tables print it
+    assert f"{last.mean():.1f} +- {last.std():.1f}" == "2773.3 +- 917.6"
+    assert plot_curves.main([run, "--summary"]) == 0
+    assert "| 125000 | 2773.3 +- 917.6 | 4 | 3208.3 at 100000 |" in capsys.readouterr().out
