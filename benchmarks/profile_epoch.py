@@ -96,6 +96,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
         "--epochs", type=int, default=2, help="learning epochs timed (2 or more: see '1st')"
     )
     p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument(
+        "--no-split",
+        action="store_true",
+        help="time whole epochs only: skip the parts and floors, each a program of its own "
+        "(on the card a compile of minutes), to compare configurations in one short call",
+    )
     p.add_argument("--out")
     args = p.parse_args(argv)
     rows = []
@@ -121,15 +127,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
             # loop runs its slowest seed's epochs, so a spread across seeds is paid for in idle
             # seeds
             fit_epochs.append(jax.device_get(m["model/epochs"]).tolist())
-        split = algo.epoch_time_split(algo.profile_components(state))
-        floor = floors(algo, state)
-        floor_epoch = {
-            "env": floor["env"],
-            "sac": floor["sac"],
-            "rollout": floor["rollout"] * cfg.fits_per_epoch,
-        }
+        split = floor_epoch = None
+        if not args.no_split:
+            split = algo.epoch_time_split(algo.profile_components(state))
+            floor = floors(algo, state)
+            floor_epoch = {
+                "env": floor["env"],
+                "sac": floor["sac"],
+                "rollout": floor["rollout"] * cfg.fits_per_epoch,
+            }
         row = {
             "preset": args.preset,
+            "overrides": args.overrides,
             "seeds": num_seeds,
             "device": str(jax.devices()[0].device_kind),
             "compile_s": compile_s,
@@ -151,8 +160,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     cols = ["S", "epoch s", "1st", "env", "(floor)", "fit", "fit ep", "rollout", "(floor)"]
     cols += ["sac", "(floor)"]
     print("\n" + " ".join(f"{c:>8}" for c in [*cols, "GB"]))
+    nan = float("nan")  # the parts and floors of a --no-split row
     for r in rows:
-        s, f = r["split_s"], r["floor_s"]
+        s = r["split_s"] or dict.fromkeys(("env", "model_fit", "rollout", "sac"), nan)
+        f = r["floor_s"] or dict.fromkeys(("env", "rollout", "sac"), nan)
         vals = [r["epoch_s"], r["epoch_s_all"][0], s["env"], f["env"], s["model_fit"]]
         vals += [max(r["fit_epochs"][-1]), s["rollout"], f["rollout"]]
         vals += [s["sac"], f["sac"], r["peak_gib"] or 0.0]

@@ -168,6 +168,19 @@ def test_profile_epoch_times_several_epochs_and_writes_each_seed_count(tmp_path,
     assert "1st" in capsys.readouterr().out
 
 
+def test_profile_epoch_no_split_times_epochs_only_and_records_overrides(tmp_path, capsys):
+    bench = _load("profile_epoch")
+    out = tmp_path / "prof.json"
+    args = ["--preset", "point_mass", "--seeds", "1", "--epochs", "2", "--no-split"]
+    rows = bench.main([*args, "--set", "num_envs=2", "--out", str(out)])
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["split_s"] is None and row["floor_s"] is None
+    assert row["overrides"] == ["num_envs=2"] and row == json.loads(json.dumps(rows[0]))
+    assert len(row["epoch_s_all"]) == 2 and all(t > 0 for t in row["epoch_s_all"])
+    table = capsys.readouterr().out.strip().splitlines()[-1].split()
+    assert table[0] == "1" and table[3] == "nan"  # S, epoch, 1st, then the env part: not run
+
+
 def test_kernel_count_counts_launches_not_fused_or_control_ops():
     import jax
     import jax.numpy as jnp
