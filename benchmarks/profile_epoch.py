@@ -12,11 +12,13 @@ For each seed count S, this builds the preset, runs the random-exploration epoch
 
     python benchmarks/profile_epoch.py --preset hopper --seeds 1,4,8,16 --out prof.json
     python benchmarks/profile_epoch.py --preset hopper-cpu-quick --seeds 1 --epochs 1   # CPU
+    python benchmarks/profile_epoch.py --preset hopper-vec --seeds 1 --no-split --set num_envs=25
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
 import time
@@ -160,10 +162,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     cols = ["S", "epoch s", "1st", "env", "(floor)", "fit", "fit ep", "rollout", "(floor)"]
     cols += ["sac", "(floor)"]
     print("\n" + " ".join(f"{c:>8}" for c in [*cols, "GB"]))
-    nan = float("nan")  # the parts and floors of a --no-split row
+    not_run = collections.defaultdict(lambda: float("nan"))  # a --no-split row's parts, floors
     for r in rows:
-        s = r["split_s"] or dict.fromkeys(("env", "model_fit", "rollout", "sac"), nan)
-        f = r["floor_s"] or dict.fromkeys(("env", "rollout", "sac"), nan)
+        s, f = r["split_s"] or not_run, r["floor_s"] or not_run
         vals = [r["epoch_s"], r["epoch_s_all"][0], s["env"], f["env"], s["model_fit"]]
         vals += [max(r["fit_epochs"][-1]), s["rollout"], f["rollout"]]
         vals += [s["sac"], f["sac"], r["peak_gib"] or 0.0]
