@@ -8,10 +8,18 @@ standard deviation across seeds. Records without an evaluation are skipped.
     python -m scripts.plot_curves runs/hopper --summary        # the table only, no figure
     python -m scripts.plot_curves runs/hopper --summary --timing   # and where the time went
     python -m scripts.plot_curves runs/hopper --summary --evals    # and every evaluation
+    python -m scripts.plot_curves runs/hopper --summary --fit-cost # what the fits cost
 
 `--timing` adds a wall-clock table per run from the records' `time/*` fields: compile, the
 epochs, the evaluations, their total, the mean epoch in the first and last quarter of the
 epochs run (the fits grow with D_env), and the model fit's epochs in those quarters.
+
+`--fit-cost` splits the learning epochs' wall-clock by least squares into a fixed part, a
+cost per model-fit minibatch step and a cost per rollout step (the columns [1, minibatch
+steps, rollout length]). An epoch's minibatch steps are its fits x the slowest seed's mean
+fit epochs x ceil(num_train / batch_size), with `batch_size` from the run's config.json: the
+seed-vmapped fit runs every seed until the last has stopped, and the per-fit epoch counts
+are not recorded, so the slowest seed's mean stands in for each fit's slowest seed.
 """
 
 from __future__ import annotations
@@ -122,6 +130,63 @@ def timing(label: str, records: list[dict]) -> str:
     )
 
 
+def fit_steps(record: dict, batch_size: int) -> float | None:
+    """Model-fit minibatch steps of one epoch record (see `--fit-cost`); None without a fit."""
+    epochs = record.get("model/epochs", [None])
+    if None in epochs or not any(record.get("model/fits", [0])):
+        return None
+    fits = max(record["model/fits"])
+    rows = max(record["model/num_train"])
+    return float(fits * max(epochs) * np.ceil(rows / batch_size))
+
+
+def fit_cost(label: str, records: list[dict], batch_size: int) -> str:
+    """One Markdown row of the least-squares split of the learning epochs' wall-clock.
+
+    Columns: epochs used, fixed s, ms per fit minibatch step, ms per rollout step, the mean
+    epoch and its fitted fit part in the last quarter of those epochs, and the mean absolute
+    residual (s).
+
+    Raises:
+        ValueError: fewer than four epochs with a fit, `time/epoch` and `rollout/length`.
+    """
+    rows = []
+    for r in records:
+        steps = fit_steps(r, batch_size)
+        k = r.get("rollout/length", [None])
+        if steps is None or None in k or "time/epoch" not in r:
+            continue
+        rows.append((steps, max(k), r["time/epoch"]))
+    if len(rows) < 4:
+        raise ValueError(f"{label}: {len(rows)} learning epochs with fit metrics, need 4")
+    a = np.asarray(rows, float)
+    design = np.column_stack([np.ones(len(a)), a[:, 0], a[:, 1]])
+    coef, *_ = np.linalg.lstsq(design, a[:, 2], rcond=None)
+    residual = np.mean(np.abs(design @ coef - a[:, 2]))
+    last = a[-max(1, len(a) // 4) :]
+    return (
+        f"| {label} | {len(a)} | {coef[0]:.2f} | {1e3 * coef[1]:.3f} | {1e3 * coef[2]:.1f} "
+        f"| {last[:, 2].mean():.2f} | {coef[1] * last[:, 0].mean():.2f} | {residual:.2f} |"
+    )
+
+
+def run_batch_size(path: str) -> int:
+    """The ensemble's minibatch size from the config.json beside a run's metrics.jsonl.
+
+    Raises:
+        FileNotFoundError: no config.json there. ValueError: it names no ensemble batch_size.
+    """
+    folder = path if os.path.isdir(path) else os.path.dirname(path)
+    file = os.path.join(folder, "config.json")
+    if not os.path.isfile(file):
+        raise FileNotFoundError(f"{path}: no config.json for the fit's batch size")
+    with open(file) as f:
+        size = json.load(f).get("ensemble", {}).get("batch_size")
+    if not isinstance(size, int) or size < 1:
+        raise ValueError(f"{file}: no ensemble.batch_size")
+    return size
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="plot_curves", description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", help="run directories or metrics.jsonl files")
@@ -131,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--summary", action="store_true", help="print the table only")
     p.add_argument("--timing", action="store_true", help="add the wall-clock table")
     p.add_argument("--evals", action="store_true", help="add every evaluation, seed by seed")
+    p.add_argument(
+        "--fit-cost", action="store_true", help="add the least-squares split of epoch time"
+    )
     args = p.parse_args(argv)
     labels = args.labels or args.runs
     if len(labels) != len(args.runs):
@@ -161,6 +229,19 @@ def main(argv: list[str] | None = None) -> int:
             for label, run in zip(labels, args.runs, strict=True):
                 print(timing(label, read_records(run)))
         except ValueError as e:
+            print(f"plot_curves: {e}", file=sys.stderr)
+            return 2
+    if args.fit_cost:
+        print()
+        print(
+            "| run | learning epochs | fixed s | ms per fit step | ms per rollout step "
+            "| last quarter s/epoch | of it fits s | mean abs residual s |"
+        )
+        print("|---|---|---|---|---|---|---|---|")
+        try:
+            for label, run in zip(labels, args.runs, strict=True):
+                print(fit_cost(label, read_records(run), run_batch_size(run)))
+        except (OSError, ValueError) as e:
             print(f"plot_curves: {e}", file=sys.stderr)
             return 2
     if args.summary:

@@ -108,3 +108,39 @@ def test_committed_proof_run_gives_the_quoted_figures(capsys):
     assert f"{last.mean():.1f} +- {last.std():.1f}" == "2773.3 +- 917.6"
     assert plot_curves.main([run, "--summary"]) == 0
     assert "| 125000 | 2773.3 +- 917.6 | 4 | 3208.3 at 100000 |" in capsys.readouterr().out
+
+
+def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
+    """Epoch times built from known costs: 2 s fixed, 0.5 ms a fit step, 30 ms a rollout step."""
+    records = [{"epoch": 1, "time/epoch": 1.0, "model/fits": [0, 0], "model/epochs": [None, None]}]
+    for e in range(2, 10):
+        num_train, mean_epochs, k = 1000 * e, [10.0 + e, 12.0], 1 + e // 3
+        steps = 4 * max(mean_epochs) * np.ceil(num_train / 256)  # 4 fits, slowest seed
+        records.append(
+            {
+                "epoch": e,
+                "time/epoch": 2.0 + 5e-4 * steps + 0.03 * k,
+                "model/fits": [4, 4],
+                "model/epochs": mean_epochs,
+                "model/num_train": [num_train, num_train],
+                "rollout/length": [k, k],
+            }
+        )
+    records[-1].update({"env_steps": 9000, "eval/return_mean": [5.0, 6.0]})  # main() needs a curve
+    _write(tmp_path / "metrics.jsonl", records)
+    (tmp_path / "config.json").write_text(json.dumps({"ensemble": {"batch_size": 256}}))
+    assert plot_curves.fit_steps(records[0], 256) is None  # exploration: no fit
+    assert plot_curves.fit_steps(records[1], 256) == 4 * 12.0 * 8
+    row = plot_curves.fit_cost("run", records, plot_curves.run_batch_size(str(tmp_path)))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:5] == ["run", "8", "2.00", "0.500", "30.0"]
+    last = records[-2:]
+    assert cells[5] == f"{np.mean([r['time/epoch'] for r in last]):.2f}"
+    assert float(cells[7]) < 0.005
+    assert plot_curves.main([str(tmp_path), "--labels", "run", "--summary", "--fit-cost"]) == 0
+    assert row in capsys.readouterr().out
+    (tmp_path / "config.json").unlink()
+    assert plot_curves.main([str(tmp_path), "--summary", "--fit-cost"]) == 2
+    assert "no config.json" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="need 4"):
+        plot_curves.fit_cost("run", records[:4], 256)
