@@ -283,6 +283,15 @@ def _hopper_vec() -> MBPOConfig:
     return dataclasses.replace(_hopper(), num_envs=10)
 
 
+def _hopper_vec25() -> MBPOConfig:
+    # `hopper-vec` with 25 environments per seed: 40 vectorised steps an epoch, 500 SAC updates
+    # after each (still G = 20 per transition); 25 is the smallest count above 10 that divides
+    # the 250-step fit interval. One seed on an H200 (session U): 2.93 s of an epoch outside the
+    # fits, 3395.5 eval return at 125k, 718.3 s for the run with its 124.9 s compile; the small
+    # CPU preset learns as with 10 (benchmarks/RESULTS.md, issue 7).
+    return dataclasses.replace(_hopper(), num_envs=25)
+
+
 def _halfcheetah(env: str) -> MBPOConfig:
     # MBPO HalfCheetah: k = 1 throughout, G = 40, target entropy -3, 400 epochs; "fast"
     # physics as for Hopper.
@@ -342,6 +351,7 @@ def _point_mass() -> MBPOConfig:
 PRESETS = {
     "hopper": _hopper,
     "hopper-vec": _hopper_vec,
+    "hopper-vec25": _hopper_vec25,
     "halfcheetah": lambda: _halfcheetah("halfcheetah"),
     "halfcheetah_flip": lambda: _halfcheetah("halfcheetah_flip"),
     "ohob_cube": lambda: dataclasses.replace(

@@ -30,6 +30,7 @@ def test_hopper_preset_is_mbpo_defaults():
     [
         ("hopper", "fast"),
         ("hopper-vec", "fast"),
+        ("hopper-vec25", "fast"),
         ("halfcheetah", "fast"),
         ("halfcheetah_flip", "fast"),
         ("ohob_cube", "faithful"),
@@ -42,9 +43,10 @@ def test_preset_physics(name, physics):
     assert preset(name).physics == physics
 
 
-def test_hopper_vec_differs_from_hopper_only_in_num_envs():
-    vec, one = preset("hopper-vec").validate(), preset("hopper")
-    assert vec == dataclasses.replace(one, num_envs=10)
+@pytest.mark.parametrize("name, num_envs", [("hopper-vec", 10), ("hopper-vec25", 25)])
+def test_hopper_vec_differs_from_hopper_only_in_num_envs(name, num_envs):
+    vec, one = preset(name).validate(), preset("hopper")
+    assert vec == dataclasses.replace(one, num_envs=num_envs)
     # the same work per epoch: transitions, fits, and G updates per transition
     assert vec.steps_per_epoch == 1000 and vec.fits_per_epoch == 4
     assert vec.updates_per_step * (vec.steps_per_epoch // vec.num_envs) == 20 * 1000

@@ -144,3 +144,23 @@ def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
     assert "no config.json" in capsys.readouterr().err
     with pytest.raises(ValueError, match="need 4"):
         plot_curves.fit_cost("run", records[:4], 256)
+
+
+ONE_SEED_RUN = "benchmarks/runs/hopper_vec_1seed_25envs_125k_h200_session_u"
+
+
+def test_committed_one_seed_run_gives_the_quoted_figures(capsys):
+    """README.md and RESULTS.md quote this run (H200, session U); recompute from its records."""
+    root = os.path.join(os.path.dirname(__file__), os.pardir)
+    run = os.path.join(root, ONE_SEED_RUN)
+    with open(os.path.join(run, "config.json")) as f:
+        config = json.load(f)
+    assert (config["total_steps"], config["num_envs"], config["run"]["seeds"]) == (125_000, 25, [0])
+    with open(os.path.join(run, "hopper_train.log")) as f:
+        assert "mbpo-train: done in 718.3s" in f.read()
+    args = [run, "--summary", "--timing", "--fit-cost", "--labels", "r"]
+    assert plot_curves.main(args) == 0
+    out = capsys.readouterr().out
+    assert "| r | 125000 | 3395.5 +- 0.0 | 1 | 3395.5 at 125000 |" in out
+    assert "| r | 125 | 125000 | 124.9 | 552.9 | 25.8 | 703.5 | 3.14 (21.3) | 5.54 (8.6) |" in out
+    assert "| r | 120 | 2.93 | 0.189 | -4.1 | 5.54 | 2.66 | 0.02 |" in out
