@@ -1,11 +1,13 @@
 """scripts.plot_curves: reading metrics.jsonl, the summary figures, clear errors."""
 
+import dataclasses
 import json
 import os
 
 import numpy as np
 import pytest
 
+from mbpo_jax.config import override, preset
 from scripts import plot_curves
 
 
@@ -156,6 +158,10 @@ def test_committed_one_seed_run_gives_the_quoted_figures(capsys):
     with open(os.path.join(run, "config.json")) as f:
         config = json.load(f)
     assert (config["total_steps"], config["num_envs"], config["run"]["seeds"]) == (125_000, 25, [0])
+    # run as `--preset hopper-vec --set num_envs=25`: the `hopper-vec25` preset, as quoted
+    quoted = override(preset("hopper-vec25"), ["eval_every=25", "eval_episodes=10"])
+    recorded = {k: v for k, v in config.items() if k != "run"}
+    assert recorded == json.loads(json.dumps(dataclasses.asdict(quoted)))
     with open(os.path.join(run, "hopper_train.log")) as f:
         assert "mbpo-train: done in 718.3s" in f.read()
     args = [run, "--summary", "--timing", "--fit-cost", "--labels", "r"]
