@@ -218,29 +218,29 @@ def main(argv: list[str] | None = None) -> int:
         print("|---|---|---|---|")
         for label, (steps, returns) in zip(labels, curves, strict=True):
             print("\n".join(evaluations(label, steps, returns)))
-    if args.timing:
+    tables = [
+        (
+            args.timing,
+            "run | epochs | env steps | compile s | epochs s | evals s | total s "
+            "| s/epoch, first quarter (fit epochs) | last quarter (fit epochs)",
+            lambda label, run: timing(label, read_records(run)),
+        ),
+        (
+            args.fit_cost,
+            "run | learning epochs | fixed s | ms per fit step | ms per rollout step "
+            "| last quarter s/epoch | of it fits s | mean abs residual s",
+            lambda label, run: fit_cost(label, read_records(run), run_batch_size(run)),
+        ),
+    ]
+    for wanted, header, row in tables:
+        if not wanted:
+            continue
         print()
-        print(
-            "| run | epochs | env steps | compile s | epochs s | evals s | total s "
-            "| s/epoch, first quarter (fit epochs) | last quarter (fit epochs) |"
-        )
-        print("|---|---|---|---|---|---|---|---|---|")
+        print(f"| {header} |")
+        print("|" + "---|" * (header.count("|") + 1))
         try:
             for label, run in zip(labels, args.runs, strict=True):
-                print(timing(label, read_records(run)))
-        except ValueError as e:
-            print(f"plot_curves: {e}", file=sys.stderr)
-            return 2
-    if args.fit_cost:
-        print()
-        print(
-            "| run | learning epochs | fixed s | ms per fit step | ms per rollout step "
-            "| last quarter s/epoch | of it fits s | mean abs residual s |"
-        )
-        print("|---|---|---|---|---|---|---|---|")
-        try:
-            for label, run in zip(labels, args.runs, strict=True):
-                print(fit_cost(label, read_records(run), run_batch_size(run)))
+                print(row(label, run))
         except (OSError, ValueError) as e:
             print(f"plot_curves: {e}", file=sys.stderr)
             return 2

@@ -90,12 +90,16 @@ def test_timing_sums_the_run_and_its_quarters(tmp_path, capsys):
 PROOF_RUN = "benchmarks/runs/hopper_vec_4seeds_125k_session_s"
 
 
+def _committed_run(path: str) -> tuple[str, dict]:
+    """(directory, config.json) of a run committed under benchmarks/runs/."""
+    run = os.path.join(os.path.dirname(__file__), os.pardir, path)
+    with open(os.path.join(run, "config.json")) as f:
+        return run, json.load(f)
+
+
 def test_committed_proof_run_gives_the_quoted_figures(capsys):
     """README.md and RESULTS.md quote this run; recompute its figures from the raw records."""
-    root = os.path.join(os.path.dirname(__file__), os.pardir)
-    run = os.path.join(root, PROOF_RUN)
-    with open(os.path.join(run, "config.json")) as f:
-        config = json.load(f)
+    run, config = _committed_run(PROOF_RUN)
     assert (config["total_steps"], config["num_envs"], config["run"]["seeds"]) == (
         125_000,
         10,
@@ -153,10 +157,7 @@ ONE_SEED_RUN = "benchmarks/runs/hopper_vec_1seed_25envs_125k_h200_session_u"
 
 def test_committed_one_seed_run_gives_the_quoted_figures(capsys):
     """README.md and RESULTS.md quote this run (H200, session U); recompute from its records."""
-    root = os.path.join(os.path.dirname(__file__), os.pardir)
-    run = os.path.join(root, ONE_SEED_RUN)
-    with open(os.path.join(run, "config.json")) as f:
-        config = json.load(f)
+    run, config = _committed_run(ONE_SEED_RUN)
     assert (config["total_steps"], config["num_envs"], config["run"]["seeds"]) == (125_000, 25, [0])
     # run as `--preset hopper-vec --set num_envs=25`: the `hopper-vec25` preset, as quoted
     quoted = override(preset("hopper-vec25"), ["eval_every=25", "eval_episodes=10"])
