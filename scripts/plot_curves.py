@@ -174,17 +174,19 @@ def run_batch_size(path: str) -> int:
     """The ensemble's minibatch size from the config.json beside a run's metrics.jsonl.
 
     Raises:
-        FileNotFoundError: no config.json there. ValueError: it names no ensemble batch_size.
+        ValueError: config.json is missing, corrupt or not an MBPO configuration.
     """
+    # read as `mbpo-train --resume` does; imported here since they load JAX
+    from mbpo_jax.checkpoint import CheckpointError, read_config
+    from mbpo_jax.config import MBPOConfig
+
     folder = path if os.path.isdir(path) else os.path.dirname(path)
-    file = os.path.join(folder, "config.json")
-    if not os.path.isfile(file):
-        raise FileNotFoundError(f"{path}: no config.json for the fit's batch size")
-    with open(file) as f:
-        size = json.load(f).get("ensemble", {}).get("batch_size")
-    if not isinstance(size, int) or size < 1:
-        raise ValueError(f"{file}: no ensemble.batch_size")
-    return size
+    try:
+        saved = read_config(folder)
+    except CheckpointError as e:
+        raise ValueError(f"{e} (the fit's batch size)") from e
+    saved.pop("run", None)
+    return MBPOConfig.from_dict(saved).ensemble.batch_size
 
 
 def main(argv: list[str] | None = None) -> int:

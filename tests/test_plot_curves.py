@@ -1,13 +1,12 @@
 """scripts.plot_curves: reading metrics.jsonl, the summary figures, clear errors."""
 
-import dataclasses
 import json
 import os
 
 import numpy as np
 import pytest
 
-from mbpo_jax.config import override, preset
+from mbpo_jax.config import MBPOConfig, override, preset
 from scripts import plot_curves
 
 
@@ -90,6 +89,11 @@ def test_timing_sums_the_run_and_its_quarters(tmp_path, capsys):
 PROOF_RUN = "benchmarks/runs/hopper_vec_4seeds_125k_session_s"
 
 
+def _write_config(folder, config: MBPOConfig) -> None:
+    """config.json as `mbpo-train` writes it, with the run's seeds."""
+    (folder / "config.json").write_text(json.dumps({**config.to_dict(), "run": {"seeds": [0]}}))
+
+
 def _committed_run(path: str) -> tuple[str, dict]:
     """(directory, config.json) of a run committed under benchmarks/runs/."""
     run = os.path.join(os.path.dirname(__file__), os.pardir, path)
@@ -134,7 +138,7 @@ def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
         )
     records[-1].update({"env_steps": 9000, "eval/return_mean": [5.0, 6.0]})  # main() needs a curve
     _write(tmp_path / "metrics.jsonl", records)
-    (tmp_path / "config.json").write_text(json.dumps({"ensemble": {"batch_size": 256}}))
+    _write_config(tmp_path, override(preset("point_mass"), ["ensemble.batch_size=256"]))
     assert plot_curves.fit_steps(records[0], 256) is None  # exploration: no fit
     assert plot_curves.fit_steps(records[1], 256) == 4 * 12.0 * 8
     row = plot_curves.fit_cost("run", records, plot_curves.run_batch_size(str(tmp_path)))
@@ -147,7 +151,10 @@ def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
     assert row in capsys.readouterr().out
     (tmp_path / "config.json").unlink()
     assert plot_curves.main([str(tmp_path), "--summary", "--fit-cost"]) == 2
-    assert "no config.json" in capsys.readouterr().err
+    assert "config.json not found" in capsys.readouterr().err
+    (tmp_path / "config.json").write_text("{broken")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        plot_curves.run_batch_size(str(tmp_path))
     with pytest.raises(ValueError, match="need 4"):
         plot_curves.fit_cost("run", records[:4], 256)
 
@@ -161,8 +168,7 @@ def test_committed_one_seed_run_gives_the_quoted_figures(capsys):
     assert (config["total_steps"], config["num_envs"], config["run"]["seeds"]) == (125_000, 25, [0])
     # run as `--preset hopper-vec --set num_envs=25`: the `hopper-vec25` preset, as quoted
     quoted = override(preset("hopper-vec25"), ["eval_every=25", "eval_episodes=10"])
-    recorded = {k: v for k, v in config.items() if k != "run"}
-    assert recorded == json.loads(json.dumps(dataclasses.asdict(quoted)))
+    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
     with open(os.path.join(run, "hopper_train.log")) as f:
         assert "mbpo-train: done in 718.3s" in f.read()
     args = [run, "--summary", "--timing", "--fit-cost", "--labels", "r"]
