@@ -13,6 +13,16 @@ For each seed count S, this builds the preset, runs the random-exploration epoch
     python benchmarks/profile_epoch.py --preset hopper --seeds 1,4,8,16 --out prof.json
     python benchmarks/profile_epoch.py --preset hopper-cpu-quick --seeds 1 --epochs 1   # CPU
     python benchmarks/profile_epoch.py --preset hopper-vec --seeds 1 --no-split --set num_envs=25
+    python benchmarks/profile_epoch.py --combine e10.json e25.json e50.json
+
+Each timed epoch's model-fit minibatch steps are recorded with its time (`fit_steps`, counted
+as `scripts.plot_curves --fit-cost` counts them), since the fits stop early after a varying
+number of epochs and so blur a comparison of whole epochs. `--combine` reads such result files
+(from several configurations whose fits are the same program, e.g. `--no-split` rows of
+different `num_envs`) and splits every timed epoch by least squares into a fixed part per row
+and one minibatch-step cost shared by all rows: the rows' fixed parts are their epochs with
+the fits taken out. Files written before `fit_steps` was recorded get the steps from the
+fit schedule (`schedule_num_train`), which a test checks against the recorded counts.
 """
 
 from __future__ import annotations
@@ -25,11 +35,13 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from mbpo_jax.config import override, preset
+from mbpo_jax.config import MBPOConfig, override, preset
 from mbpo_jax.logger import peak_memory_gib, write_results
 from mbpo_jax.mbpo import MBPO
 from mbpo_jax.rollout import rollout_length
+from scripts.plot_curves import fit_steps
 
 
 def _time(fn, *args, repeats=3):
@@ -39,6 +51,94 @@ def _time(fn, *args, repeats=3):
         out = fn(*args)
     jax.block_until_ready(out)
     return (time.perf_counter() - t0) / repeats
+
+
+_FIT_KEYS = ("model/epochs", "model/fits", "model/num_train")
+
+
+def schedule_num_train(cfg: MBPOConfig, epoch: int) -> tuple[int, float]:
+    """The fits of learning epoch `epoch` (0 = the first after exploration) and their mean
+    training rows, from the fit schedule alone.
+
+    A fit runs when the learned transitions are a multiple of `model_train_freq`
+    (`MBPO._train_epoch`), on D_env's size then less its holdout split, min(floor(size *
+    holdout_ratio), max_holdout) rows (`DynamicsEnsemble.fit`; float32 as there).
+
+    Returns:
+        (number of fits, mean num_train over them); (0, nan) for an epoch without a fit.
+    """
+    explore_epochs = -(-cfg.init_exploration_steps // cfg.steps_per_epoch)
+    start = (explore_epochs + epoch) * cfg.steps_per_epoch
+    sizes = [
+        s
+        for s in range(start, start + cfg.steps_per_epoch)
+        if s >= cfg.init_exploration_steps
+        and (s - cfg.init_exploration_steps) % cfg.model_train_freq == 0
+    ]
+    if not sizes:
+        return 0, float("nan")
+    e = cfg.ensemble
+    ratio = np.float32(e.holdout_ratio)
+    hold = [min(int(np.floor(np.float32(s) * ratio)), e.max_holdout) for s in sizes]
+    return len(sizes), float(np.mean([s - h for s, h in zip(sizes, hold, strict=True)]))
+
+
+def _row_fit_steps(cfg: MBPOConfig, row: dict) -> list[float]:
+    """A result row's fit minibatch steps per timed epoch: recorded, or from the schedule."""
+    if "fit_steps" in row:
+        return row["fit_steps"]
+    steps = []
+    for j, epochs in enumerate(row["fit_epochs"]):
+        fits, rows = schedule_num_train(cfg, j)
+        record = {"model/epochs": epochs, "model/fits": [fits], "model/num_train": [rows]}
+        steps.append(fit_steps(record, cfg.ensemble.batch_size) if fits else None)
+    return steps
+
+
+def combine(paths: list[str]) -> dict:
+    """Least-squares split of every timed epoch in `paths` (profile_epoch result files).
+
+    Model: epoch_s = fixed[row] + c * fit_steps, with one fixed part per result row and one
+    cost c per fit minibatch step shared by all rows (their fits must be the same program:
+    same seeds, same ensemble). Epochs without a fit are left out.
+
+    Returns:
+        {"rows": [{"label", "epochs", "fixed_s"}], "ms_per_fit_step", "mean_abs_residual_s"}.
+
+    Raises:
+        ValueError: too few epochs to separate the parts, or a file without result rows.
+    """
+    labels, design, times = [], [], []
+    for path in paths:
+        with open(path) as f:
+            results = json.load(f)
+        rows = results.get("rows") if isinstance(results, dict) else None
+        if not rows:
+            raise ValueError(f"{path}: no profile_epoch result rows")
+        preset_name = results["meta"]["args"]["preset"]
+        for row in rows:
+            cfg = override(preset(preset_name), row["overrides"])
+            labels.append(f"{path}: S={row['seeds']} {' '.join(row['overrides'])}".strip())
+            for t, steps in zip(row["epoch_s_all"], _row_fit_steps(cfg, row), strict=True):
+                if steps is not None:
+                    design.append((len(labels) - 1, steps))
+                    times.append(t)
+    n = len(labels)
+    if len(times) < n + 2:
+        raise ValueError(f"{len(times)} epochs with a fit for {n} rows: need at least {n + 2}")
+    a = np.zeros((len(times), n + 1))
+    for i, (r, steps) in enumerate(design):
+        a[i, r], a[i, n] = 1.0, steps
+    coef, *_ = np.linalg.lstsq(a, np.asarray(times), rcond=None)
+    counts = np.bincount([r for r, _ in design], minlength=n)
+    return {
+        "rows": [
+            {"label": lab, "epochs": int(c), "fixed_s": float(f)}
+            for lab, c, f in zip(labels, counts, coef[:n], strict=True)
+        ],
+        "ms_per_fit_step": 1e3 * float(coef[n]),
+        "mean_abs_residual_s": float(np.mean(np.abs(a @ coef - np.asarray(times)))),
+    }
 
 
 def floors(algo: MBPO, state) -> dict[str, float]:
@@ -105,7 +205,23 @@ def main(argv: list[str] | None = None) -> list[dict]:
         "(on the card a compile of minutes), to compare configurations in one short call",
     )
     p.add_argument("--out")
+    p.add_argument(
+        "--combine",
+        nargs="+",
+        metavar="FILE",
+        help="split the timed epochs of these result files (no profiling); see above",
+    )
     args = p.parse_args(argv)
+    if args.combine:
+        split = combine(args.combine)
+        print("| row | epochs | fixed s (epoch without its fits) |\n|---|---:|---:|")
+        for r in split["rows"]:
+            print(f"| {r['label']} | {r['epochs']} | {r['fixed_s']:.2f} |")
+        print(
+            f"shared cost per fit minibatch step: {split['ms_per_fit_step']:.3f} ms; "
+            f"mean abs residual {split['mean_abs_residual_s']:.3f} s"
+        )
+        return [split]
     rows = []
     for num_seeds in [int(s) for s in args.seeds.split(",")]:
         cfg = override(preset(args.preset), args.overrides)
@@ -119,7 +235,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         explore_epochs = -(-cfg.init_exploration_steps // cfg.steps_per_epoch)
         for _ in range(explore_epochs):
             state, _ = fn(state)
-        epoch_s, fit_epochs = [], []
+        epoch_s, fit_epochs, num_train, steps = [], [], [], []
         for _ in range(args.epochs):
             t = time.perf_counter()
             state, m = fn(state)
@@ -128,7 +244,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
             # per seed, the mean over the epoch's fits: under the seed vmap each fit's while
             # loop runs its slowest seed's epochs, so a spread across seeds is paid for in idle
             # seeds
-            fit_epochs.append(jax.device_get(m["model/epochs"]).tolist())
+            record = {k: jax.device_get(m[k]).tolist() for k in _FIT_KEYS}
+            fit_epochs.append(record["model/epochs"])
+            num_train.append(record["model/num_train"])
+            steps.append(fit_steps(record, cfg.ensemble.batch_size))
         split = floor_epoch = None
         if not args.no_split:
             split = algo.epoch_time_split(algo.profile_components(state))
@@ -147,6 +266,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
             "epoch_s": min(epoch_s),
             "epoch_s_all": epoch_s,
             "fit_epochs": fit_epochs,
+            "num_train": num_train,
+            "fit_steps": steps,
             "split_s": split,
             "floor_s": floor_epoch,
             "peak_gib": peak_memory_gib(),

@@ -179,6 +179,47 @@ def test_profile_epoch_no_split_times_epochs_only_and_records_overrides(tmp_path
     assert len(row["epoch_s_all"]) == 2 and all(t > 0 for t in row["epoch_s_all"])
     table = capsys.readouterr().out.strip().splitlines()[-1].split()
     assert table[0] == "1" and table[3] == "nan"  # S, epoch, 1st, then the env part: not run
+    # the fit schedule that --combine falls back on gives the recorded training rows, and the
+    # recorded minibatch steps are the fits x epochs x ceil(rows / batch) of plot_curves
+    cfg = bench.override(preset("point_mass"), ["num_envs=2"])
+    for j, (rows_j, epochs_j, steps_j) in enumerate(
+        zip(row["num_train"], row["fit_epochs"], row["fit_steps"], strict=True)
+    ):
+        fits, mean_rows = bench.schedule_num_train(cfg, j)
+        assert rows_j == [mean_rows] and fits == 2
+        assert steps_j == fits * max(epochs_j) * np.ceil(mean_rows / cfg.ensemble.batch_size)
+
+
+def test_profile_epoch_combine_recovers_fixed_parts_and_a_shared_step_cost(tmp_path, capsys):
+    bench = _load("profile_epoch")
+    fixed, cost = {"num_envs=1": 3.0, "num_envs=2": 2.5}, 2e-4
+    paths = []
+    for i, (ov, f) in enumerate(fixed.items()):
+        row = {"seeds": 1, "overrides": [ov], "fit_epochs": [[10.0], [30.0], [20.0 + i]]}
+        if i == 0:  # a file of the new form: its steps as recorded
+            row["fit_steps"] = [400.0, 3000.0, 1500.0]
+        else:  # an old one: the steps come from the point-mass schedule: 2 fits an epoch, on
+            # 100 and 150, 200 and 250, 300 and 350 rows less 20% holdout, so a mean of 100,
+            # 180 and 260 training rows: 1, 1 and 2 minibatches of 256
+            row["fit_steps_expected"] = [2 * 10 * 1, 2 * 30 * 1, 2 * 21 * 2]
+        steps = row.get("fit_steps") or row.pop("fit_steps_expected")
+        row["epoch_s_all"] = [f + cost * s for s in steps]
+        path = tmp_path / f"e{i}.json"
+        path.write_text(json.dumps({"meta": {"args": {"preset": "point_mass"}}, "rows": [row]}))
+        paths.append(str(path))
+    (split,) = bench.main(["--combine", *paths])
+    assert [r["fixed_s"] for r in split["rows"]] == pytest.approx(list(fixed.values()))
+    assert split["ms_per_fit_step"] == pytest.approx(1e3 * cost)
+    assert split["mean_abs_residual_s"] < 1e-9 and "0.200 ms" in capsys.readouterr().out
+    short = json.loads(Path(paths[0]).read_text())
+    short["rows"][0]["epoch_s_all"] = short["rows"][0]["epoch_s_all"][:2]
+    short["rows"][0]["fit_steps"] = short["rows"][0]["fit_steps"][:2]
+    (tmp_path / "short.json").write_text(json.dumps(short))
+    with pytest.raises(ValueError, match="2 epochs with a fit for 1 rows: need at least 3"):
+        bench.combine([str(tmp_path / "short.json")])
+    (tmp_path / "empty.json").write_text(json.dumps({"rows": []}))
+    with pytest.raises(ValueError, match="no profile_epoch result rows"):
+        bench.combine([str(tmp_path / "empty.json")])
 
 
 def test_kernel_count_counts_launches_not_fused_or_control_ops():
@@ -352,3 +393,33 @@ def test_gpu_run_compile_cache_is_seeded_from_the_carry_and_packed_when_it_grows
         "jit__evaluate-new-cache",
     }
     assert sorted(p.name for p in out.iterdir()) == ["jax_cache.tgz", "results.tgz"]
+
+
+PROFILES_V = ROOT / "benchmarks" / "runs" / "h100_profiles_session_v"
+
+
+def test_committed_h100_profiles_give_the_quoted_figures():
+    """RESULTS.md (session V) quotes these result files; recompute its figures from them."""
+    bench = _load("profile_epoch")
+    paths = [str(PROFILES_V / f"epochs_e{n}.json") for n in (10, 25, 50)]
+    split = bench.combine(paths)
+    assert [round(r["fixed_s"], 2) for r in split["rows"]] == [3.73, 3.05, 2.84]
+    assert round(split["ms_per_fit_step"], 3) == 0.226
+    assert round(split["mean_abs_residual_s"], 3) == 0.007
+    # the fit loop (benchmarks/fit_loop.py) under three settings of XLA's command buffers
+    quoted = {
+        "": [0.188, 0.182],
+        "--xla_gpu_enable_command_buffer=": [0.356, 0.343],
+        "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL": [0.182, 0.175],
+    }
+    for i, (flags, ms) in enumerate(quoted.items(), start=1):
+        results = json.loads((PROFILES_V / f"fit_flags{i}.json").read_text())
+        assert results["meta"]["xla_flags"] == flags
+        assert [r["rows"] for r in results["rows"]] == [20_000, 100_000]
+        assert [round(r["ms_per_step"], 3) for r in results["rows"]] == ms
+    compiles = json.loads((PROFILES_V / "compile_ahead.json").read_text())["rows"]
+    assert {r["mode"]: round(r["seconds"], 1) for r in compiles} == {
+        "sequential": 151.6,
+        "parallel": 117.0,
+    }
+    assert "H100" in (PROFILES_V / "gpu.txt").read_text()

@@ -159,21 +159,38 @@ def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
         plot_curves.fit_cost("run", records[:4], 256)
 
 
-ONE_SEED_RUN = "benchmarks/runs/hopper_vec_1seed_25envs_125k_h200_session_u"
+ONE_SEED_RUNS = {  # the card, the log's last line, then the summary, timing and fit-cost rows
+    "benchmarks/runs/hopper_vec_1seed_25envs_125k_h200_session_u": (
+        "H200",
+        "mbpo-train: done in 718.3s",
+        "| r | 125000 | 3395.5 +- 0.0 | 1 | 3395.5 at 125000 |",
+        "| r | 125 | 125000 | 124.9 | 552.9 | 25.8 | 703.5 | 3.14 (21.3) | 5.54 (8.6) |",
+        "| r | 120 | 2.93 | 0.189 | -4.1 | 5.54 | 2.66 | 0.02 |",
+    ),
+    "benchmarks/runs/hopper_vec25_1seed_125k_h100_session_v": (
+        "H100",
+        "mbpo-train: done in 736.8s",
+        "| r | 125000 | 1017.5 +- 0.0 | 1 | 1811.3 at 100000 |",
+        "| r | 125 | 125000 | 109.9 | 588.0 | 24.1 | 722.0 | 3.25 (22.3) | 5.85 (8.5) |",
+        "| r | 120 | 2.99 | 0.211 | -6.8 | 5.87 | 2.94 | 0.02 |",
+    ),
+}
 
 
-def test_committed_one_seed_run_gives_the_quoted_figures(capsys):
-    """README.md and RESULTS.md quote this run (H200, session U); recompute from its records."""
-    run, config = _committed_run(ONE_SEED_RUN)
+@pytest.mark.parametrize("path", sorted(ONE_SEED_RUNS))
+def test_committed_one_seed_runs_give_the_quoted_figures(path, capsys):
+    """README.md and RESULTS.md quote these runs (sessions U and V); recompute from records."""
+    card, done, *rows = ONE_SEED_RUNS[path]
+    run, config = _committed_run(path)
     assert (config["total_steps"], config["num_envs"], config["run"]["seeds"]) == (125_000, 25, [0])
-    # run as `--preset hopper-vec --set num_envs=25`: the `hopper-vec25` preset, as quoted
+    # U ran `--preset hopper-vec --set num_envs=25`, V `--preset hopper-vec25`: the same config
     quoted = override(preset("hopper-vec25"), ["eval_every=25", "eval_episodes=10"])
     assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    with open(os.path.join(run, "gpu.txt")) as f:
+        assert card in f.read()
     with open(os.path.join(run, "hopper_train.log")) as f:
-        assert "mbpo-train: done in 718.3s" in f.read()
+        assert done in f.read()
     args = [run, "--summary", "--timing", "--fit-cost", "--labels", "r"]
     assert plot_curves.main(args) == 0
     out = capsys.readouterr().out
-    assert "| r | 125000 | 3395.5 +- 0.0 | 1 | 3395.5 at 125000 |" in out
-    assert "| r | 125 | 125000 | 124.9 | 552.9 | 25.8 | 703.5 | 3.14 (21.3) | 5.54 (8.6) |" in out
-    assert "| r | 120 | 2.93 | 0.189 | -4.1 | 5.54 | 2.66 | 0.02 |" in out
+    assert all(row in out for row in rows)
