@@ -20,9 +20,10 @@ as `scripts.plot_curves --fit-cost` counts them), since the fits stop early afte
 number of epochs and so blur a comparison of whole epochs. `--combine` reads such result files
 (from several configurations whose fits are the same program, e.g. `--no-split` rows of
 different `num_envs`) and splits every timed epoch by least squares into a fixed part per row
-and one minibatch-step cost shared by all rows: the rows' fixed parts are their epochs with
-the fits taken out. Files written before `fit_steps` was recorded get the steps from the
-fit schedule (`schedule_num_train`), which a test checks against the recorded counts.
+and one minibatch-step cost shared by all rows of the same `XLA_FLAGS`: the rows' fixed parts
+are their epochs with the fits taken out. Files written before `fit_steps` was recorded get
+the steps from the fit schedule (`schedule_num_train`), which a test checks against the
+recorded counts.
 """
 
 from __future__ import annotations
@@ -98,45 +99,52 @@ def _row_fit_steps(cfg: MBPOConfig, row: dict) -> list[float]:
 def combine(paths: list[str]) -> dict:
     """Least-squares split of every timed epoch in `paths` (profile_epoch result files).
 
-    Model: epoch_s = fixed[row] + c * fit_steps, with one fixed part per result row and one
-    cost c per fit minibatch step shared by all rows (their fits must be the same program:
-    same seeds, same ensemble). Epochs without a fit are left out.
+    Model: epoch_s = fixed[row] + c[flags] * fit_steps, with one fixed part per result row
+    and one cost per fit minibatch step shared by all rows run under the same `XLA_FLAGS`
+    (their fits must be the same program: same seeds, same ensemble). Epochs without a fit
+    are left out.
 
     Returns:
-        {"rows": [{"label", "epochs", "fixed_s"}], "ms_per_fit_step", "mean_abs_residual_s"}.
+        {"rows": [{"label", "epochs", "fixed_s", "xla_flags"}], "ms_per_fit_step": {flags:
+        ms}, "mean_abs_residual_s"}.
 
     Raises:
         ValueError: too few epochs to separate the parts, or a file without result rows.
     """
-    labels, design, times = [], [], []
+    labels, row_flags, design, times = [], [], [], []
     for path in paths:
         with open(path) as f:
             results = json.load(f)
         rows = results.get("rows") if isinstance(results, dict) else None
         if not rows:
             raise ValueError(f"{path}: no profile_epoch result rows")
-        preset_name = results["meta"]["args"]["preset"]
+        meta = results["meta"]
         for row in rows:
-            cfg = override(preset(preset_name), row["overrides"])
+            cfg = override(preset(meta["args"]["preset"]), row["overrides"])
             labels.append(f"{path}: S={row['seeds']} {' '.join(row['overrides'])}".strip())
+            row_flags.append(meta.get("xla_flags", ""))
             for t, steps in zip(row["epoch_s_all"], _row_fit_steps(cfg, row), strict=True):
                 if steps is not None:
                     design.append((len(labels) - 1, steps))
                     times.append(t)
-    n = len(labels)
-    if len(times) < n + 2:
-        raise ValueError(f"{len(times)} epochs with a fit for {n} rows: need at least {n + 2}")
-    a = np.zeros((len(times), n + 1))
+    flags = sorted(set(row_flags))
+    n, unknowns = len(labels), len(labels) + len(flags)
+    if len(times) < unknowns + 1:
+        raise ValueError(
+            f"{len(times)} epochs with a fit for {n} rows under {len(flags)} XLA_FLAGS "
+            f"settings: need at least {unknowns + 1}"
+        )
+    a = np.zeros((len(times), unknowns))
     for i, (r, steps) in enumerate(design):
-        a[i, r], a[i, n] = 1.0, steps
+        a[i, r], a[i, n + flags.index(row_flags[r])] = 1.0, steps
     coef, *_ = np.linalg.lstsq(a, np.asarray(times), rcond=None)
     counts = np.bincount([r for r, _ in design], minlength=n)
     return {
         "rows": [
-            {"label": lab, "epochs": int(c), "fixed_s": float(f)}
-            for lab, c, f in zip(labels, counts, coef[:n], strict=True)
+            {"label": lab, "epochs": int(c), "fixed_s": float(f), "xla_flags": fl}
+            for lab, c, f, fl in zip(labels, counts, coef[:n], row_flags, strict=True)
         ],
-        "ms_per_fit_step": 1e3 * float(coef[n]),
+        "ms_per_fit_step": {fl: 1e3 * float(c) for fl, c in zip(flags, coef[n:], strict=True)},
         "mean_abs_residual_s": float(np.mean(np.abs(a @ coef - np.asarray(times)))),
     }
 
@@ -214,13 +222,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = p.parse_args(argv)
     if args.combine:
         split = combine(args.combine)
-        print("| row | epochs | fixed s (epoch without its fits) |\n|---|---:|---:|")
+        print("| row | XLA_FLAGS | epochs | fixed s (epoch without its fits) |")
+        print("|---|---|---:|---:|")
         for r in split["rows"]:
-            print(f"| {r['label']} | {r['epochs']} | {r['fixed_s']:.2f} |")
-        print(
-            f"shared cost per fit minibatch step: {split['ms_per_fit_step']:.3f} ms; "
-            f"mean abs residual {split['mean_abs_residual_s']:.3f} s"
-        )
+            print(f"| {r['label']} | {r['xla_flags']} | {r['epochs']} | {r['fixed_s']:.2f} |")
+        for flags, ms in split["ms_per_fit_step"].items():
+            print(f"cost per fit minibatch step, XLA_FLAGS '{flags}': {ms:.3f} ms")
+        print(f"mean abs residual {split['mean_abs_residual_s']:.3f} s")
         return [split]
     rows = []
     for num_seeds in [int(s) for s in args.seeds.split(",")]:
