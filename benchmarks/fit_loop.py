@@ -10,10 +10,14 @@ This benchmark fits the MBPO Hopper ensemble (7 members of 4x200, batch 256, inp
 targets 11 + 1) on random data of each --rows size for exactly --epochs epochs (early stopping
 off), for each --steps-per-trip value and --seeds seeds vmapped, and reports milliseconds per
 minibatch step (one step of all members of all seeds). Compilation is excluded (one warm-up
-call); median of --repeats calls.
+call); median of --repeats calls. It also counts the kernels of one minibatch step: the
+innermost while body of the compiled fit (`sac_update.innermost_loop_kernels`; with
+steps_per_trip above 1, the inner scan's body), with its copies apart, since a copy of a
+loop-carried buffer is a launch that does no arithmetic.
 
     python benchmarks/fit_loop.py --rows 20000 100000 --steps-per-trip 1 8 --seeds 1 4
     python benchmarks/fit_loop.py --rows 2000 --epochs 2 --steps-per-trip 1 8   # CPU check
+    python benchmarks/fit_loop.py --rows 20000 100000 --steps-per-trip 1 --adam tree flat
     python benchmarks/fit_loop.py --rows 2000 --capacity 125000 --steps-per-trip 1 --seeds 1 8
 
 With --capacity the buffer holds --rows valid rows of a larger capacity, as early in an MBPO
@@ -25,8 +29,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +42,9 @@ from mbpo_jax import replay
 from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
 from mbpo_jax.logger import write_results
 from mbpo_jax.types import Transition
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sac_update import innermost_loop_kernels  # a sibling script, as sac_inloop.py does
 
 OBS, ACT = 11, 3
 
@@ -52,19 +62,27 @@ def _buffer(key, rows: int, capacity: int = 0) -> replay.ReplayBuffer:
     return replay.insert(replay.init(example, max(rows, capacity)), data)
 
 
-def time_fit(rows: int, spt: int, seeds: int, epochs: int, repeats: int, capacity: int = 0) -> dict:
+def time_fit(
+    rows: int, spt: int, seeds: int, epochs: int, repeats: int, capacity: int = 0, adam="tree"
+) -> dict:
     # patience above the epoch cap: every member trains exactly `epochs` epochs
     cfg = dataclasses.replace(
-        EnsembleConfig(), max_epochs=epochs, patience=epochs + 1, steps_per_trip=spt
+        EnsembleConfig(),
+        max_epochs=epochs,
+        patience=epochs + 1,
+        steps_per_trip=spt,
+        flat_adam=adam == "flat",
     )
     model = DynamicsEnsemble(cfg, OBS, ACT)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     states = jax.jit(jax.vmap(model.init))(keys)
     bufs = jax.jit(jax.vmap(lambda k: _buffer(k, rows, capacity)))(keys)
-    fit = jax.jit(jax.vmap(model.fit))
     t0 = time.perf_counter()
+    fit = jax.jit(jax.vmap(model.fit)).lower(states, bufs, keys).compile()
     _, m = jax.block_until_ready(fit(states, bufs, keys))
     compile_s = time.perf_counter() - t0
+    # the minibatch loop is the fit's innermost while loop: one trip is steps_per_trip steps
+    body, kernels = innermost_loop_kernels(fit.as_text())
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -77,6 +95,7 @@ def time_fit(rows: int, spt: int, seeds: int, epochs: int, repeats: int, capacit
         "rows": rows,
         "capacity": max(rows, capacity),
         "steps_per_trip": spt,
+        "adam": adam,
         "seeds": seeds,
         "epochs": int(m["epochs"][0]),
         "minibatch_steps": steps,
@@ -84,6 +103,9 @@ def time_fit(rows: int, spt: int, seeds: int, epochs: int, repeats: int, capacit
         "ms_per_step": 1e3 * s / steps,
         "compile_s": compile_s,
         "times_s": times,
+        "trip_kernels": sum(kernels.values()),
+        "trip_kernels_by_op": dict(kernels),
+        "trip_body": body,
     }
 
 
@@ -99,6 +121,13 @@ def main(argv=None):
         default=0,
         help="buffer capacity (default: each --rows value): a fit early in a run, rows << capacity",
     )
+    p.add_argument(
+        "--adam",
+        nargs="+",
+        choices=["tree", "flat"],
+        default=["tree"],
+        help="Adam per parameter leaf (tree) or over one flat vector (EnsembleConfig.flat_adam)",
+    )
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -109,22 +138,25 @@ def main(argv=None):
         f"{getattr(dev, 'device_kind', '')}"
     )
     print(
-        f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'steps':>6s} {'fit s':>7s} "
-        f"{'ms/step':>8s}"
+        f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'adam':>5s} {'steps':>6s} {'fit s':>7s} "
+        f"{'ms/step':>8s} {'kernels':>7s} {'copies':>6s}"
     )
     rows = []
     for n in a.rows:
         for seeds in a.seeds:
-            for spt in a.steps_per_trip:
-                r = time_fit(n, spt, seeds, a.epochs, a.repeats, a.capacity)
+            for spt, adam in itertools.product(a.steps_per_trip, a.adam):
+                r = time_fit(n, spt, seeds, a.epochs, a.repeats, a.capacity, adam)
                 rows.append(r)
                 print(
-                    f"{n:8d} {seeds:5d} {spt:10d} {r['minibatch_steps']:6d} {r['fit_s']:7.3f} "
-                    f"{r['ms_per_step']:8.3f}",
+                    f"{n:8d} {seeds:5d} {spt:10d} {adam:>5s} {r['minibatch_steps']:6d} "
+                    f"{r['fit_s']:7.3f} "
+                    f"{r['ms_per_step']:8.3f} {r['trip_kernels']:7d} "
+                    f"{r['trip_kernels_by_op'].get('copy', 0):6d}",
                     flush=True,
                 )
                 if a.out:
                     write_results(a.out, rows, a)
+    return rows
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ target, entropy-regularised target, learned temperature, Adam, Polyak):
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import functools
 import re
@@ -222,15 +223,21 @@ _NOT_KERNELS = {
 }
 
 
-def kernel_count(compiled_text: str) -> int:
-    """Operations that launch work in an optimised HLO module (a proxy for GPU kernels).
+# "%name = SHAPE op(": SHAPE is one array or a tuple such as "(f32[4]{0}, /*index=1*/s32[])",
+# as a multi-output fusion or a while loop has
+_INSTRUCTION = re.compile(r"= (?:\((?:[^()]|\([^()]*\))*\)|\S+) ([a-z][\w\-]*)\(")
 
-    Counts the instructions of every computation that is not itself the body of a fusion or a
-    reducer, leaving out those that launch nothing (parameters, tuples, bitcasts, control
-    flow). On a GPU each counted instruction is one kernel or library call.
+
+def kernels_by_computation(compiled_text: str) -> dict[str, collections.Counter]:
+    """Launching operations of an optimised HLO module, by computation and op kind.
+
+    Covers every computation that is not itself the body of a fusion or a reducer, leaving
+    out instructions that launch nothing (parameters, tuples, bitcasts, control flow). On a
+    GPU each counted instruction is one kernel or library call.
     """
     called = set(re.findall(r"(?:calls|to_apply)=%?([\w.\-]+)", compiled_text))
-    count, current = 0, None
+    counts: dict[str, collections.Counter] = {}
+    current = None
     for line in compiled_text.splitlines():
         head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
         if head:
@@ -239,10 +246,36 @@ def kernel_count(compiled_text: str) -> int:
         if line.startswith("}"):
             current = None
             continue
-        op = re.search(r"= \S+ ([a-z][\w\-]*)\(", line)
+        op = _INSTRUCTION.search(line)
         if current and current not in called and op and op.group(1) not in _NOT_KERNELS:
-            count += 1
-    return count
+            counts.setdefault(current, collections.Counter())[op.group(1)] += 1
+    return counts
+
+
+def kernel_count(compiled_text: str) -> int:
+    """Operations that launch work in an optimised HLO module (a proxy for GPU kernels): the
+    total of `kernels_by_computation`."""
+    return sum(sum(c.values()) for c in kernels_by_computation(compiled_text).values())
+
+
+def innermost_loop_kernels(compiled_text: str) -> tuple[str, collections.Counter]:
+    """The busiest while-loop body that runs no loop of its own, and its kernels by op kind:
+    in a program of nested loops, the work of one trip of the innermost loop."""
+    bodies = set(re.findall(r"body=%?([\w.\-]+)", compiled_text))
+    with_loops = set()
+    current = None
+    for line in compiled_text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        current = head.group(1) if head else (None if line.startswith("}") else current)
+        op = _INSTRUCTION.search(line)
+        if current and op and op.group(1) == "while":
+            with_loops.add(current)
+    counts = kernels_by_computation(compiled_text)
+    inner = [b for b in bodies - with_loops if b in counts]
+    if not inner:
+        raise ValueError("no while-loop body launches any kernel")
+    name = max(inner, key=lambda b: sum(counts[b].values()))
+    return name, counts[name]
 
 
 def compiled_update_stats(name, cfg, obs, act) -> dict:

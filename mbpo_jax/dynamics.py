@@ -119,6 +119,12 @@ class EnsembleConfig:
             epoch (structure; the result is the same for every value). Default 1: on the H100
             8 steps a trip were 3-4% slower than 1 (benchmarks/RESULTS.md, session I), so the
             round trips cost less than the idle steps.
+        flat_adam: Adam over each member's parameters as one flat vector (`optax.flatten`):
+            the same elementwise arithmetic on 1 buffer instead of 12 per moment. In the
+            minibatch loop XLA copies a loop-carried buffer that two fusions read, and the
+            CPU compiler copies 35 buffers a step per-leaf against 8 flat (`benchmarks/
+            fit_loop.py --flat-adam`); the card's count is not measured yet (structure; the
+            result is the same up to float rounding).
     """
 
     num_members: int = 7
@@ -138,6 +144,7 @@ class EnsembleConfig:
     improvement_threshold: float = 0.01
     logvar_bound_penalty: float = 0.01
     steps_per_trip: int = 1
+    flat_adam: bool = False
 
     def validate(self) -> None:
         """Raises ValueError naming the first invalid field."""
@@ -329,7 +336,8 @@ class DynamicsEnsemble:
     @property
     def optimizer(self) -> optax.GradientTransformation:
         """Adam; L2 decay is part of the loss (MBPO), not decoupled."""
-        return optax.adam(self.config.learning_rate)
+        adam = optax.adam(self.config.learning_rate)
+        return optax.flatten(adam) if self.config.flat_adam else adam
 
     def _holdout_rows(self, capacity: int) -> int:
         """Static number H of holdout slots (>= 1) for a buffer of `capacity` rows."""

@@ -259,6 +259,33 @@ def test_kernel_count_counts_launches_not_fused_or_control_ops():
         "}\n"
     )
     assert bench.kernel_count(hlo) == 2
+    # a multi-output fusion (a tuple shape) is one kernel too; a loop nest's innermost body
+    nested = (
+        "HloModule m\n\n"
+        "%inner (p: f32[4]) -> f32[4] {\n"
+        "  %p = f32[4]{0} parameter(0)\n"
+        "  %a = f32[4]{0} sine(%p)\n"
+        "  ROOT %b = f32[4]{0} cosine(%a)\n"
+        "}\n\n"
+        "%outer (q: f32[4]) -> f32[4] {\n"
+        "  %q = f32[4]{0} parameter(0)\n"
+        "  %t = (f32[4]{0}, /*index=1*/s32[]) fusion(%q), kind=kLoop, calls=%fused_computation\n"
+        "  %g = f32[4]{0} get-tuple-element(%t), index=0\n"
+        "  ROOT %w = (f32[4]{0}, s32[]) while(%g), condition=%c, body=%inner\n"
+        "}\n\n"
+        "%fused_computation (p: f32[4]) -> (f32[4], s32[]) {\n"
+        "  %p = f32[4]{0} parameter(0)\n"
+        "  ROOT %s = f32[4]{0} sine(%p)\n"
+        "}\n\n"
+        "ENTRY %main (x: f32[4]) -> f32[4] {\n"
+        "  %x = f32[4]{0} parameter(0)\n"
+        "  ROOT %w = (f32[4]{0}, s32[]) while(%x), condition=%c, body=%outer\n"
+        "}\n"
+    )
+    by = bench.kernels_by_computation(nested)
+    assert by == {"inner": {"sine": 1, "cosine": 1}, "outer": {"fusion": 1}}
+    assert bench.kernel_count(nested) == 3
+    assert bench.innermost_loop_kernels(nested) == ("inner", {"sine": 1, "cosine": 1})
 
 
 def test_update_stats_see_the_fused_passes_extra_flops_in_fewer_kernels():
@@ -286,6 +313,16 @@ def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path)
     assert all(r["minibatch_steps"] == 2 and r["epochs"] == 1 for r in rows)
     assert all(r["capacity"] == 2000 for r in rows)
     assert all(r["ms_per_step"] > 0 for r in rows)
+    # the kernels of one minibatch step: the same step whatever the trip length
+    assert rows[0]["trip_kernels"] == sum(rows[0]["trip_kernels_by_op"].values()) > 10
+    assert rows[0]["trip_kernels_by_op"] == rows[1]["trip_kernels_by_op"]
+    # Adam over one flat vector: the same steps, fewer loop-carried buffers to copy
+    flat_args = ["--rows", "600", "--epochs", "1", "--repeats", "1", "--steps-per-trip", "1"]
+    (tree, flat) = bench.main([*flat_args, "--adam", "tree", "flat"])
+    assert (tree["adam"], flat["adam"]) == ("tree", "flat")
+    assert flat["minibatch_steps"] == tree["minibatch_steps"]
+    copies = [r["trip_kernels_by_op"].get("copy", 0) for r in (tree, flat)]
+    assert copies[1] < copies[0]
 
 
 def test_sac_inloop_reports_the_difference_per_extra_update_and_writes_it(tmp_path):

@@ -299,6 +299,26 @@ def test_steps_per_trip_changes_nothing_but_the_loop():
         assert int(m["epochs"]) == int(ref_m["epochs"])
 
 
+def test_flat_adam_fits_as_the_per_leaf_adam_does():
+    """`flat_adam`: the same Adam on one flat vector per member: the same fit, other buffers."""
+    t = _tiny()
+    buf = _tiny_buffer(200)
+    state = _jit(t["model"], "init")(jax.random.PRNGKey(0))
+    ref, ref_m = t["fit"](state, buf, jax.random.key(7))
+    model = DynamicsEnsemble(dataclasses.replace(TINY_CFG, flat_adam=True), 2, 1)
+    flat_state = model.init(jax.random.PRNGKey(0))
+    chex.assert_trees_all_equal(flat_state.params, state.params)
+    # one moment vector per member instead of one per leaf
+    mu = flat_state.opt_state[0].mu
+    assert mu.ndim == 2 and mu.shape[0] == TINY_CFG.num_members
+    assert mu.shape[1] == sum(x[0].size for x in jax.tree.leaves(state.params))
+    got, m = jax.jit(model.fit)(flat_state, buf, jax.random.key(7))
+    chex.assert_trees_all_close(got.params, ref.params, atol=1e-6)
+    np.testing.assert_allclose(m["train_loss_per_member"], ref_m["train_loss_per_member"], 1e-6)
+    assert int(m["epochs"]) == int(ref_m["epochs"])
+    np.testing.assert_array_equal(got.elites, ref.elites)
+
+
 def test_jit_and_non_jit_agree():
     t = _tiny()
     model = t["model"]
