@@ -20,8 +20,8 @@ as `scripts.plot_curves --fit-cost` counts them), since the fits stop early afte
 number of epochs and so blur a comparison of whole epochs. `--combine` reads such result files
 (from several configurations whose fits are the same program, e.g. `--no-split` rows of
 different `num_envs`) and splits every timed epoch by least squares into a fixed part per row
-and one minibatch-step cost shared by all rows of the same `XLA_FLAGS`: the rows' fixed parts
-are their epochs with the fits taken out. Files written before `fit_steps` was recorded get
+and one minibatch-step cost per fit program (`XLA_FLAGS`, seeds, ensemble): the rows' fixed
+parts are their epochs with the fits taken out. Files written before `fit_steps` was recorded get
 the steps from the fit schedule (`schedule_num_train`), which a test checks against the
 recorded counts.
 """
@@ -99,22 +99,26 @@ def _row_fit_steps(cfg: MBPOConfig, row: dict) -> list[float]:
 def combine(paths: list[str]) -> dict:
     """Least-squares split of every timed epoch in `paths` (profile_epoch result files).
 
-    Model: epoch_s = fixed[row] + c[flags] * fit_steps, with one fixed part per result row
-    and one cost per fit minibatch step shared by all rows run under the same `XLA_FLAGS`
-    (their fits must be the same program: same seeds, same ensemble). Epochs without a fit
-    are left out.
+    Model: epoch_s = fixed[row] + c[fit] * fit_steps, with one fixed part per result row and
+    one cost per fit minibatch step for each fit program: rows with the same `XLA_FLAGS`,
+    seed count and ensemble configuration share it. Epochs without a fit are left out.
 
     Returns:
-        {"rows": [{"label", "epochs", "fixed_s", "xla_flags"}], "ms_per_fit_step": {flags:
-        ms}, "mean_abs_residual_s"}.
+        {"rows": [{"label", "epochs", "fixed_s", "fit"}], "ms_per_fit_step": {fit: ms},
+        "mean_abs_residual_s"}, a fit named by its XLA_FLAGS, seeds and `ensemble.`
+        overrides.
 
     Raises:
-        ValueError: too few epochs to separate the parts, or a file without result rows.
+        ValueError: a file that is not JSON or holds no result rows, or too few epochs to
+            separate the parts.
     """
-    labels, row_flags, design, times = [], [], [], []
+    labels, row_fit, design, times = [], [], [], []
     for path in paths:
-        with open(path) as f:
-            results = json.load(f)
+        try:
+            with open(path) as f:
+                results = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from e
         rows = results.get("rows") if isinstance(results, dict) else None
         if not rows:
             raise ValueError(f"{path}: no profile_epoch result rows")
@@ -122,29 +126,32 @@ def combine(paths: list[str]) -> dict:
         for row in rows:
             cfg = override(preset(meta["args"]["preset"]), row["overrides"])
             labels.append(f"{path}: S={row['seeds']} {' '.join(row['overrides'])}".strip())
-            row_flags.append(meta.get("xla_flags", ""))
+            ens = [o for o in row["overrides"] if o.startswith("ensemble.")]
+            fit = f"XLA_FLAGS='{meta.get('xla_flags', '')}' S={row['seeds']} {' '.join(ens)}"
+            # the ensemble config itself decides the program; the name only labels it
+            row_fit.append((fit.strip(), repr(cfg.ensemble)))
             for t, steps in zip(row["epoch_s_all"], _row_fit_steps(cfg, row), strict=True):
                 if steps is not None:
                     design.append((len(labels) - 1, steps))
                     times.append(t)
-    flags = sorted(set(row_flags))
-    n, unknowns = len(labels), len(labels) + len(flags)
+    fits = sorted(set(row_fit))
+    n, unknowns = len(labels), len(labels) + len(fits)
     if len(times) < unknowns + 1:
         raise ValueError(
-            f"{len(times)} epochs with a fit for {n} rows under {len(flags)} XLA_FLAGS "
-            f"settings: need at least {unknowns + 1}"
+            f"{len(times)} epochs with a fit for {n} rows and {len(fits)} fit programs: "
+            f"need at least {unknowns + 1}"
         )
     a = np.zeros((len(times), unknowns))
     for i, (r, steps) in enumerate(design):
-        a[i, r], a[i, n + flags.index(row_flags[r])] = 1.0, steps
+        a[i, r], a[i, n + fits.index(row_fit[r])] = 1.0, steps
     coef, *_ = np.linalg.lstsq(a, np.asarray(times), rcond=None)
     counts = np.bincount([r for r, _ in design], minlength=n)
     return {
         "rows": [
-            {"label": lab, "epochs": int(c), "fixed_s": float(f), "xla_flags": fl}
-            for lab, c, f, fl in zip(labels, counts, coef[:n], row_flags, strict=True)
+            {"label": lab, "epochs": int(c), "fixed_s": float(f), "fit": fit[0]}
+            for lab, c, f, fit in zip(labels, counts, coef[:n], row_fit, strict=True)
         ],
-        "ms_per_fit_step": {fl: 1e3 * float(c) for fl, c in zip(flags, coef[n:], strict=True)},
+        "ms_per_fit_step": {fit[0]: 1e3 * float(c) for fit, c in zip(fits, coef[n:], strict=True)},
         "mean_abs_residual_s": float(np.mean(np.abs(a @ coef - np.asarray(times)))),
     }
 
@@ -221,13 +228,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     )
     args = p.parse_args(argv)
     if args.combine:
-        split = combine(args.combine)
-        print("| row | XLA_FLAGS | epochs | fixed s (epoch without its fits) |")
-        print("|---|---|---:|---:|")
+        try:
+            split = combine(args.combine)
+        except (OSError, ValueError) as e:
+            p.error(str(e))
+        print("| row | fit | epochs | fixed s (epoch without its fits) |\n|---|---|---:|---:|")
         for r in split["rows"]:
-            print(f"| {r['label']} | {r['xla_flags']} | {r['epochs']} | {r['fixed_s']:.2f} |")
-        for flags, ms in split["ms_per_fit_step"].items():
-            print(f"cost per fit minibatch step, XLA_FLAGS '{flags}': {ms:.3f} ms")
+            print(f"| {r['label']} | {r['fit']} | {r['epochs']} | {r['fixed_s']:.2f} |")
+        for fit, ms in split["ms_per_fit_step"].items():
+            print(f"cost per fit minibatch step, {fit}: {ms:.3f} ms")
         print(f"mean abs residual {split['mean_abs_residual_s']:.3f} s")
         return [split]
     rows = []

@@ -209,25 +209,39 @@ def test_profile_epoch_combine_recovers_fixed_parts_and_a_shared_step_cost(tmp_p
         paths.append(str(path))
     (split,) = bench.main(["--combine", *paths])
     assert [r["fixed_s"] for r in split["rows"]] == pytest.approx(list(fixed.values()))
-    assert split["ms_per_fit_step"] == {"": pytest.approx(1e3 * cost)}
-    assert split["mean_abs_residual_s"] < 1e-9 and "'': 0.200 ms" in capsys.readouterr().out
-    # a row run under other XLA_FLAGS gets a fit-step cost of its own
+    assert split["ms_per_fit_step"] == {"XLA_FLAGS='' S=1": pytest.approx(1e3 * cost)}
+    assert split["mean_abs_residual_s"] < 1e-9 and "S=1: 0.200 ms" in capsys.readouterr().out
+    # rows of another fit program (other XLA_FLAGS, another ensemble) get a cost of their own
     other = json.loads(Path(paths[0]).read_text())
     other["meta"]["xla_flags"] = "--xla_flag=1"
     other["rows"][0]["epoch_s_all"] = [2.0 + 3e-4 * s for s in other["rows"][0]["fit_steps"]]
-    (tmp_path / "other.json").write_text(json.dumps(other))
-    split = bench.combine([*paths, str(tmp_path / "other.json")])
-    assert split["rows"][2]["fixed_s"] == pytest.approx(2.0)
-    assert split["ms_per_fit_step"] == {"": pytest.approx(0.2), "--xla_flag=1": pytest.approx(0.3)}
+    flat = json.loads(Path(paths[0]).read_text())
+    flat["rows"][0]["overrides"] = ["num_envs=1", "ensemble.flat_adam=true"]
+    flat["rows"][0]["epoch_s_all"] = [1.0 + 1e-4 * s for s in flat["rows"][0]["fit_steps"]]
+    for name, results in (("other", other), ("flat", flat)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(results))
+    split = bench.combine([*paths, str(tmp_path / "other.json"), str(tmp_path / "flat.json")])
+    assert [r["fixed_s"] for r in split["rows"][2:]] == pytest.approx([2.0, 1.0])
+    assert split["ms_per_fit_step"] == {
+        "XLA_FLAGS='' S=1": pytest.approx(0.2),
+        "XLA_FLAGS='--xla_flag=1' S=1": pytest.approx(0.3),
+        "XLA_FLAGS='' S=1 ensemble.flat_adam=true": pytest.approx(0.1),
+    }
     short = json.loads(Path(paths[0]).read_text())
     short["rows"][0]["epoch_s_all"] = short["rows"][0]["epoch_s_all"][:2]
     short["rows"][0]["fit_steps"] = short["rows"][0]["fit_steps"][:2]
     (tmp_path / "short.json").write_text(json.dumps(short))
-    with pytest.raises(ValueError, match=r"2 epochs with a fit for 1 rows .* need at least 3"):
+    with pytest.raises(
+        ValueError, match="2 epochs with a fit for 1 rows and 1 fit programs: need at least 3"
+    ):
         bench.combine([str(tmp_path / "short.json")])
     (tmp_path / "empty.json").write_text(json.dumps({"rows": []}))
     with pytest.raises(ValueError, match="no profile_epoch result rows"):
         bench.combine([str(tmp_path / "empty.json")])
+    (tmp_path / "broken.json").write_text("{broken")
+    with pytest.raises(SystemExit):  # the CLI names the file and exits
+        bench.main(["--combine", str(tmp_path / "broken.json")])
+    assert "broken.json: not valid JSON" in capsys.readouterr().err
 
 
 def test_kernel_count_counts_launches_not_fused_or_control_ops():
@@ -449,7 +463,9 @@ def test_committed_h100_profiles_give_the_quoted_figures():
     paths = [str(PROFILES_V / f"epochs_e{n}.json") for n in (10, 25, 50)]
     split = bench.combine(paths)
     assert [round(r["fixed_s"], 2) for r in split["rows"]] == [3.73, 3.05, 2.84]
-    assert {k: round(v, 3) for k, v in split["ms_per_fit_step"].items()} == {"": 0.226}
+    assert {k: round(v, 3) for k, v in split["ms_per_fit_step"].items()} == {
+        "XLA_FLAGS='' S=1": 0.226
+    }
     assert round(split["mean_abs_residual_s"], 3) == 0.007
     # the fit loop (benchmarks/fit_loop.py) under three settings of XLA's command buffers
     quoted = {
