@@ -120,11 +120,12 @@ class EnsembleConfig:
             8 steps a trip were 3-4% slower than 1 (benchmarks/RESULTS.md, session I), so the
             round trips cost less than the idle steps.
         flat_adam: Adam over each member's parameters as one flat vector (`optax.flatten`):
-            the same elementwise arithmetic on 1 buffer instead of 12 per moment. In the
-            minibatch loop XLA copies a loop-carried buffer that two fusions read, and the
-            CPU compiler copies 35 buffers a step per-leaf against 8 flat (`benchmarks/
-            fit_loop.py --flat-adam`); the card's count is not measured yet (structure; the
-            result is the same up to float rounding).
+            the same elementwise arithmetic on 1 buffer instead of 12 per moment. Freezing
+            stopped members' optimiser state (a select of new and old) makes XLA copy the
+            loop-carried moments in the minibatch loop: the CPU compiler copies 35 buffers a
+            step per leaf against 8 flat (`benchmarks/fit_loop.py --adam tree flat`); the
+            card's count is not measured yet (structure; the result is the same up to float
+            rounding).
     """
 
     num_members: int = 7
