@@ -228,6 +228,19 @@ _NOT_KERNELS = {
 _INSTRUCTION = re.compile(r"= (?:\((?:[^()]|\([^()]*\))*\)|\S+) ([a-z][\w\-]*)\(")
 
 
+def _instructions(compiled_text: str):
+    """(computation, op kind) of every instruction of an HLO module's text."""
+    current = None
+    for line in compiled_text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if head:
+            current = head.group(1)
+        elif line.startswith("}"):
+            current = None
+        elif current and (op := _INSTRUCTION.search(line)):
+            yield current, op.group(1)
+
+
 def kernels_by_computation(compiled_text: str) -> dict[str, collections.Counter]:
     """Launching operations of an optimised HLO module, by computation and op kind.
 
@@ -237,18 +250,9 @@ def kernels_by_computation(compiled_text: str) -> dict[str, collections.Counter]
     """
     called = set(re.findall(r"(?:calls|to_apply)=%?([\w.\-]+)", compiled_text))
     counts: dict[str, collections.Counter] = {}
-    current = None
-    for line in compiled_text.splitlines():
-        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
-        if head:
-            current = head.group(1)
-            continue
-        if line.startswith("}"):
-            current = None
-            continue
-        op = _INSTRUCTION.search(line)
-        if current and current not in called and op and op.group(1) not in _NOT_KERNELS:
-            counts.setdefault(current, collections.Counter())[op.group(1)] += 1
+    for computation, op in _instructions(compiled_text):
+        if computation not in called and op not in _NOT_KERNELS:
+            counts.setdefault(computation, collections.Counter())[op] += 1
     return counts
 
 
@@ -262,14 +266,7 @@ def innermost_loop_kernels(compiled_text: str) -> tuple[str, collections.Counter
     """The busiest while-loop body that runs no loop of its own, and its kernels by op kind:
     in a program of nested loops, the work of one trip of the innermost loop."""
     bodies = set(re.findall(r"body=%?([\w.\-]+)", compiled_text))
-    with_loops = set()
-    current = None
-    for line in compiled_text.splitlines():
-        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
-        current = head.group(1) if head else (None if line.startswith("}") else current)
-        op = _INSTRUCTION.search(line)
-        if current and op and op.group(1) == "while":
-            with_loops.add(current)
+    with_loops = {c for c, op in _instructions(compiled_text) if op == "while"}
     counts = kernels_by_computation(compiled_text)
     inner = [b for b in bodies - with_loops if b in counts]
     if not inner:
