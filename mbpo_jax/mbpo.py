@@ -139,11 +139,9 @@ class MBPO:
 
         Seed s uses `jax.random.PRNGKey(s)`, so seed 0 of a vmapped run equals a single-seed run.
         """
-        seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
-        if not seeds:
-            raise ValueError("at least one seed is needed")
-        keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-        state = TrainState(seeds=self._init_seeds(keys), step=jnp.int32(0), epoch=jnp.int32(0))
+        keys = _seed_keys(seeds)
+        program = self._executables.get(_signature("init", keys), self._init_seeds)
+        state = TrainState(seeds=program(keys), step=jnp.int32(0), epoch=jnp.int32(0))
         return commit(state)
 
     @functools.partial(jax.jit, static_argnums=0)
@@ -285,7 +283,13 @@ class MBPO:
     def _train_epoch_jit(self):
         return jax.jit(self._train_epoch, donate_argnums=0)
 
-    def compile(self, state: TrainState, parallel: bool = True) -> float:
+    def compile(
+        self,
+        state: TrainState | None = None,
+        *,
+        seeds: int | Sequence[int] | None = None,
+        parallel: bool = True,
+    ) -> float:
         """Compiles the epoch and the evaluation for `state`'s shapes, the two side by side.
 
         XLA compiles a program mostly on one thread and releases the GIL while it does, so the
@@ -295,21 +299,34 @@ class MBPO:
         and `evaluate` calls whose arguments have these shapes run the executables built here
         (the same programs jit would build); calls with other shapes still go through jit.
 
+        Given `seeds` instead of a state, `init`'s program for those seeds compiles beside the
+        other two, before any state exists, and a later `init(seeds)` runs it: the state's
+        shapes come from the lowered init. Compiling init is most of what init costs (CPU,
+        `hopper-vec25`, 1 seed: 4.4 s tracing and 15.2 s compiling against 0.2 s running), so
+        this takes it off the run's critical path and counts it as compile time.
+
         Args:
             state: a train state, or its `jax.eval_shape` (only shapes and dtypes are used).
-            parallel: False compiles the two programs one after the other (the benchmark's
+            seeds: the seeds of a later `init` call (an int S means 0..S-1), instead of `state`.
+            parallel: False compiles the programs one after the other (the benchmark's
                 baseline).
 
         Returns:
             Seconds spent tracing and compiling.
         """
+        if (state is None) == (seeds is None):
+            raise ValueError("compile takes a state or seeds, not both or neither")
         t0 = time.perf_counter()
-        params, key = state.seeds.sac.policy_params, jax.random.PRNGKey(0)
         # tracing holds the GIL, so the programs are lowered one after the other
-        lowered = {
-            _signature("epoch", state): self._train_epoch_jit.lower(state),
-            _signature("evaluate", params, key): self._evaluate_jit.lower(params, key),
-        }
+        lowered = {}
+        if seeds is not None:
+            keys = _seed_keys(seeds)
+            lowered[_signature("init", keys)] = init = type(self)._init_seeds.lower(self, keys)
+            scalar = jax.ShapeDtypeStruct((), jnp.int32)
+            state = TrainState(seeds=init.out_info, step=scalar, epoch=scalar)
+        params, key = state.seeds.sac.policy_params, jax.random.PRNGKey(0)
+        lowered[_signature("epoch", state)] = self._train_epoch_jit.lower(state)
+        lowered[_signature("evaluate", params, key)] = self._evaluate_jit.lower(params, key)
         with ThreadPoolExecutor(len(lowered) if parallel else 1) as pool:
             compiled = list(pool.map(lambda program: program.compile(), lowered.values()))
         self._executables.update(zip(lowered, compiled, strict=True))
@@ -555,6 +572,14 @@ def commit(state: TrainState) -> TrainState:
     the whole program again.
     """
     return jax.device_put(state, jax.devices()[0])
+
+
+def _seed_keys(seeds: int | Sequence[int]) -> jax.Array:
+    """PRNG keys [S, 2] of the seeds (an int S means seeds 0..S-1)."""
+    seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+    if not seeds:
+        raise ValueError("at least one seed is needed")
+    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
 
 
 def _signature(name: str, *args: Any) -> tuple:

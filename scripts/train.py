@@ -138,6 +138,13 @@ def run(args) -> int:
     ckpt_dir = os.path.join(out, "checkpoints")
 
     t0 = time.perf_counter()
+    # this line comes before the compile (minutes on a CPU): benchmarks/gpu_run.sh reads the
+    # physics from it to stop a mistaken run early
+    print(
+        f"mbpo-train: {config.env} ({config.physics} physics), {len(seeds)} seed(s), "
+        f"{num_epochs} epochs of {config.steps_per_epoch} steps on {jax.devices()[0]}",
+        flush=True,
+    )
     if args.resume:
         # restore with the saved shapes, then grow D_env if the run was extended
         start_epoch, state = checkpoint.restore(ckpt_dir, MBPO(saved).init(seeds))
@@ -151,28 +158,29 @@ def run(args) -> int:
             record = config.to_dict()
             record["run"] = {"seeds": seeds}
             checkpoint.write_config(out, record)
+        jax.block_until_ready(state)
+        init_s = time.perf_counter() - t0
+        # the epoch and evaluation programs compile side by side before the first epoch, so
+        # every epoch's time/epoch is the steady-state time
+        compile_s = algo.compile(state)
     else:
         start_epoch = 0
-        state = algo.init(seeds)
         if os.path.exists(os.path.join(out, "metrics.jsonl")):
             raise ValueError(f"{out} already holds a run; use --resume {out} or another --out")
+        # init's program compiles beside the epoch's and the evaluation's, before the state
+        # exists: it is most of what init costs (13 s of 14 on the H100, session V)
+        compile_s = algo.compile(seeds=seeds)
+        t_init = time.perf_counter()
+        state = jax.block_until_ready(algo.init(seeds))
+        init_s = time.perf_counter() - t_init
         record = config.to_dict()
         record["run"] = {"seeds": seeds}
         checkpoint.write_config(out, record)
-    jax.block_until_ready(state)
-    # this line comes before the compile (minutes on a CPU): benchmarks/gpu_run.sh reads the
-    # physics from it to stop a mistaken run early
     print(
-        f"mbpo-train: {config.env} ({config.physics} physics), {len(seeds)} seed(s), "
-        f"{num_epochs} epochs of "
-        f"{config.steps_per_epoch} steps on {jax.devices()[0]}; "
-        f"init {time.perf_counter() - t0:.1f}s",
+        f"mbpo-train: compiled the epoch and the evaluation in {compile_s:.1f}s"
+        f"{'' if args.resume else ' (with init)'}; init {init_s:.1f}s",
         flush=True,
     )
-    # the epoch and evaluation programs compile side by side before the first epoch, so every
-    # epoch's time/epoch is the steady-state time
-    compile_s = algo.compile(state)
-    print(f"mbpo-train: compiled the epoch and the evaluation in {compile_s:.1f}s", flush=True)
 
     writer = JsonlWriter(os.path.join(out, "metrics.jsonl"), append=bool(args.resume))
     progress = _Progress(num_epochs, start_epoch, disable=args.no_progress)
@@ -191,6 +199,7 @@ def run(args) -> int:
             }
             if epoch == start_epoch:
                 record["time/compile"] = compile_s
+                record["time/init"] = init_s
             if (epoch + 1) % config.eval_every == 0 or epoch + 1 == num_epochs:
                 t_eval = time.perf_counter()
                 key = jax.random.fold_in(jax.random.PRNGKey(args.eval_seed), epoch + 1)

@@ -139,6 +139,29 @@ def test_compile_ahead_runs_the_same_programs(run):
     assert fresh._train_epoch_jit._cache_size() == 1
 
 
+def test_compile_with_seeds_builds_init_too(run):
+    """`compile(seeds=...)` compiles init beside the others; nothing traces afterwards."""
+    algo, states, metrics = run
+    fresh = MBPO(algo.config)
+    # init's jit is the class's, shared by equal configs, so the fixture's init is in its cache
+    init_traces = fresh._init_seeds._cache_size()
+    assert fresh.compile(seeds=[0, 1]) > 0
+    state = fresh.init(seeds=[0, 1])
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(states[0]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    state, m = fresh.train_epoch(state)
+    for name, v in jax.device_get(m).items():
+        np.testing.assert_array_equal(v, metrics[0][name], err_msg=name)
+    fresh.evaluate(state, jax.random.PRNGKey(3))
+    # init's, the epoch's and the evaluation's ahead-of-time programs ran, not jit's
+    assert fresh._init_seeds._cache_size() == init_traces
+    assert fresh._train_epoch_jit._cache_size() == 0 and fresh._evaluate_jit._cache_size() == 0
+    with pytest.raises(ValueError, match="a state or seeds"):
+        fresh.compile(state, seeds=[0])
+    with pytest.raises(ValueError, match="a state or seeds"):
+        fresh.compile()
+
+
 def test_learns_point_mass_better_than_random(run):
     algo, states, _ = run
     key = jax.random.PRNGKey(7)

@@ -107,7 +107,7 @@ def test_first_line_names_the_physics_before_the_compile(tmp_path, monkeypatch, 
     # it must not wait for the compile (minutes)
     from mbpo_jax.mbpo import MBPO
 
-    def compile_reached(self, state):
+    def compile_reached(self, *args, **kwargs):
         raise RuntimeError("compile reached")
 
     monkeypatch.setattr(MBPO, "compile", compile_reached)
