@@ -185,6 +185,10 @@ class MBPOConfig:
             # runs saved before 2026-12-14 stored 0 ("auto"); the fit is the same for every
             # value, so such a run resumes with today's default
             ensemble["steps_per_trip"] = EnsembleConfig.steps_per_trip
+        if "ensemble" in d:
+            # a saved ensemble without the key fitted with per-leaf Adam (the default until
+            # 2026-12-16), whose optimiser state a flat Adam's template would not restore
+            ensemble.setdefault("flat_adam", False)
         d["ensemble"] = _build(EnsembleConfig, ensemble)
         d["sac"] = _build(SACConfig, d.get("sac", {}))
         d["env_options"] = tuple(tuple(p) for p in d.get("env_options", ()))

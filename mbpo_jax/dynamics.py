@@ -122,10 +122,12 @@ class EnsembleConfig:
         flat_adam: Adam over each member's parameters as one flat vector (`optax.flatten`):
             the same elementwise arithmetic on 1 buffer instead of 12 per moment. Freezing
             stopped members' optimiser state (a select of new and old) makes XLA copy the
-            loop-carried moments in the minibatch loop: the CPU compiler copies 35 buffers a
-            step per leaf against 8 flat (`benchmarks/fit_loop.py --adam tree flat`); the
-            card's count is not measured yet (structure; the result is the same up to float
-            rounding).
+            loop-carried moments in the minibatch loop when they are 12 leaves: on the H100 a
+            minibatch step had 64 kernels with 12 copies per leaf against 53 with 1 flat, and
+            took 0.182 against 0.152 ms at 100k rows (`benchmarks/fit_loop.py --adam tree
+            flat`, benchmarks/RESULTS.md, session W); the CPU's step is as fast either way.
+            Default True; False is the per-leaf Adam of runs saved before the default changed
+            (structure; the result is the same up to float rounding).
     """
 
     num_members: int = 7
@@ -145,7 +147,7 @@ class EnsembleConfig:
     improvement_threshold: float = 0.01
     logvar_bound_penalty: float = 0.01
     steps_per_trip: int = 1
-    flat_adam: bool = False
+    flat_adam: bool = True
 
     def validate(self) -> None:
         """Raises ValueError naming the first invalid field."""

@@ -484,3 +484,56 @@ def test_committed_h100_profiles_give_the_quoted_figures():
         "parallel": 117.0,
     }
     assert "H100" in (PROFILES_V / "gpu.txt").read_text()
+
+
+PROFILES_W = ROOT / "benchmarks" / "runs" / "h100_profiles_session_w"
+
+
+def _rows(path: Path) -> list[dict]:
+    return json.loads(path.read_text())["rows"]
+
+
+def test_committed_h100_profiles_of_session_w_give_the_quoted_figures():
+    """RESULTS.md (session W) quotes these result files; recompute its figures from them."""
+    assert "H100" in (PROFILES_W / "gpu.txt").read_text()
+    # the fit loop with per-leaf and flat Adam: ms a step, kernels and copies of a step
+    fit = _rows(PROFILES_W / "fit_adam.json")
+    assert [(r["rows"], r["adam"]) for r in fit] == [
+        (20_000, "tree"),
+        (20_000, "flat"),
+        (100_000, "tree"),
+        (100_000, "flat"),
+    ]
+    assert [round(r["ms_per_step"], 3) for r in fit] == [0.189, 0.160, 0.182, 0.152]
+    assert [r["trip_kernels"] for r in fit] == [64, 53, 64, 53]
+    assert [r["trip_kernels_by_op"].get("copy", 0) for r in fit] == [12, 1, 12, 1]
+    bench = _load("profile_epoch")
+    # the whole epoch under XLA's command buffers for loops, its baseline in the same call
+    split = bench.combine([str(PROFILES_W / f"flags{i}.json") for i in (1, 2)])
+    assert [round(r["fixed_s"], 2) for r in split["rows"]] == [3.03, 3.05]
+    loops = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+    assert {k: round(v, 3) for k, v in split["ms_per_fit_step"].items()} == {
+        "XLA_FLAGS='' S=1 ensemble.flat_adam=true": 0.181,
+        f"XLA_FLAGS='{loops}' S=1 ensemble.flat_adam=true": 0.192,
+    }
+    assert round(split["mean_abs_residual_s"], 3) == 0.016
+    # 8 seeds against 1 at 25 envs per seed
+    one, eight = (_rows(PROFILES_W / f"seeds{s}.json")[0] for s in (1, 8))
+    assert [round(e, 2) for e in one["epoch_s_all"]] == [3.12, 3.50, 4.09]
+    assert [round(e, 2) for e in eight["epoch_s_all"]] == [6.33, 7.39, 10.08]
+    ratios = [b / a for a, b in zip(one["epoch_s_all"], eight["epoch_s_all"], strict=True)]
+    assert [round(r, 2) for r in ratios] == [2.03, 2.11, 2.46]
+    assert (round(one["peak_gib"], 2), round(eight["peak_gib"], 2)) == (1.02, 7.43)
+    assert (one["fit_steps"], eight["fit_steps"]) == ([370, 2248, 5423], [1400, 2328, 5808])
+    split = bench.combine([str(PROFILES_W / f"seeds{s}.json") for s in (1, 8)])
+    assert [round(r["fixed_s"], 2) for r in split["rows"]] == [3.06, 5.29]
+    assert [round(v, 3) for v in split["ms_per_fit_step"].values()] == [0.192, 0.831]
+    assert round(split["mean_abs_residual_s"], 3) == 0.058
+
+
+def test_committed_cpu_flat_adam_probe_gives_the_quoted_figures():
+    """RESULTS.md's flat Adam row quotes this CPU probe (session W): alternated, 5 repeats."""
+    rows = _rows(ROOT / "benchmarks" / "runs" / "cpu_session_w" / "fit_adam.json")
+    assert [r["adam"] for r in rows] == ["tree", "flat", "flat", "tree"]
+    assert [round(r["ms_per_step"], 1) for r in rows] == [24.7, 20.5, 20.2, 20.0]
+    assert [r["trip_kernels"] for r in rows] == [130, 90, 90, 130]

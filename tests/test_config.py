@@ -121,6 +121,15 @@ def test_config_saved_with_the_old_auto_steps_per_trip_loads():
     cfg.validate()
 
 
+def test_config_saved_before_flat_adam_loads_with_per_leaf_adam():
+    saved = preset("hopper").to_dict()
+    assert saved["ensemble"].pop("flat_adam") is True  # today's default
+    cfg = MBPOConfig.from_dict(json.loads(json.dumps(saved)))
+    # its checkpoints hold per-leaf Adam moments, which only a per-leaf template restores
+    assert cfg == override(preset("hopper"), ["ensemble.flat_adam=false"])
+    assert MBPOConfig.from_dict(preset("hopper").to_dict()) == preset("hopper")
+
+
 def test_solver_physics_validates():
     cfg = dataclasses.replace(preset("hopper"), physics="solver 4:1").validate()
     assert cfg.physics == "solver 4:1"

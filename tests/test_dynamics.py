@@ -301,11 +301,13 @@ def test_steps_per_trip_changes_nothing_but_the_loop():
 
 def test_flat_adam_fits_as_the_per_leaf_adam_does():
     """`flat_adam`: the same Adam on one flat vector per member: the same fit, other buffers."""
-    t = _tiny()
+    assert TINY_CFG.flat_adam  # the default
     buf = _tiny_buffer(200)
-    state = _jit(t["model"], "init")(jax.random.PRNGKey(0))
-    ref, ref_m = t["fit"](state, buf, jax.random.key(7))
-    model = DynamicsEnsemble(dataclasses.replace(TINY_CFG, flat_adam=True), 2, 1)
+    leafwise = DynamicsEnsemble(dataclasses.replace(TINY_CFG, flat_adam=False), 2, 1)
+    state = leafwise.init(jax.random.PRNGKey(0))
+    assert len(jax.tree.leaves(state.opt_state[0].mu)) == len(jax.tree.leaves(state.params))
+    ref, ref_m = jax.jit(leafwise.fit)(state, buf, jax.random.key(7))
+    model = DynamicsEnsemble(TINY_CFG, 2, 1)
     flat_state = model.init(jax.random.PRNGKey(0))
     chex.assert_trees_all_equal(flat_state.params, state.params)
     # one moment vector per member instead of one per leaf

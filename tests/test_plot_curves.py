@@ -159,8 +159,12 @@ def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
         plot_curves.fit_cost("run", records[:4], 256)
 
 
-ONE_SEED_RUNS = {  # the card, the log's last line, then the summary, timing and fit-cost rows
+# the overrides on `hopper-vec25`, the card, the log's last line, then the summary, timing
+# and fit-cost rows; U and V fitted with per-leaf Adam, the default until session W
+LEAFWISE = ["eval_every=25", "eval_episodes=10", "ensemble.flat_adam=false"]
+ONE_SEED_RUNS = {
     "benchmarks/runs/hopper_vec_1seed_25envs_125k_h200_session_u": (
+        LEAFWISE,
         "H200",
         "mbpo-train: done in 718.3s",
         "| r | 125000 | 3395.5 +- 0.0 | 1 | 3395.5 at 125000 |",
@@ -168,23 +172,32 @@ ONE_SEED_RUNS = {  # the card, the log's last line, then the summary, timing and
         "| r | 120 | 2.93 | 0.189 | -4.1 | 5.54 | 2.66 | 0.02 |",
     ),
     "benchmarks/runs/hopper_vec25_1seed_125k_h100_session_v": (
+        LEAFWISE,
         "H100",
         "mbpo-train: done in 736.8s",
         "| r | 125000 | 1017.5 +- 0.0 | 1 | 1811.3 at 100000 |",
         "| r | 125 | 125000 | 109.9 | 588.0 | 24.1 | 722.0 | 3.25 (22.3) | 5.85 (8.5) |",
         "| r | 120 | 2.99 | 0.211 | -6.8 | 5.87 | 2.94 | 0.02 |",
     ),
+    "benchmarks/runs/hopper_vec25_1seed_125k_flat_adam_h100_session_w": (
+        ["eval_every=25", "eval_episodes=10"],
+        "H100",
+        "mbpo-train: done in 703.7s",
+        "| r | 125000 | 3638.7 +- 0.0 | 1 | 3638.7 at 125000 |",
+        "| r | 125 | 125000 | 123.9 | 534.5 | 43.0 | 701.4 | 3.17 (23.2) | 5.15 (8.0) |",
+        "| r | 120 | 3.03 | 0.165 | -2.6 | 5.15 | 2.14 | 0.01 |",
+    ),
 }
 
 
 @pytest.mark.parametrize("path", sorted(ONE_SEED_RUNS))
 def test_committed_one_seed_runs_give_the_quoted_figures(path, capsys):
-    """README.md and RESULTS.md quote these runs (sessions U and V); recompute from records."""
-    card, done, *rows = ONE_SEED_RUNS[path]
+    """README.md and RESULTS.md quote these runs (sessions U, V, W); recompute from records."""
+    overrides, card, done, *rows = ONE_SEED_RUNS[path]
     run, config = _committed_run(path)
     assert (config["total_steps"], config["num_envs"], config["run"]["seeds"]) == (125_000, 25, [0])
-    # U ran `--preset hopper-vec --set num_envs=25`, V `--preset hopper-vec25`: the same config
-    quoted = override(preset("hopper-vec25"), ["eval_every=25", "eval_episodes=10"])
+    # U ran `--preset hopper-vec --set num_envs=25`, V and W `--preset hopper-vec25`
+    quoted = override(preset("hopper-vec25"), overrides)
     assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
     with open(os.path.join(run, "gpu.txt")) as f:
         assert card in f.read()
