@@ -302,7 +302,7 @@ class MBPO:
         Given `seeds` instead of a state, `init`'s program for those seeds compiles beside the
         other two, before any state exists, and a later `init(seeds)` runs it: the state's
         shapes come from the lowered init. Compiling init is most of what init costs (CPU,
-        `hopper-vec25`, 1 seed: 4.4 s tracing and 15.2 s compiling against 0.2 s running), so
+        `hopper-cpu-quick`: init took 17.5 s through jit, 0.1 s as a compiled program), so
         this takes it off the run's critical path and counts it as compile time.
 
         Args:

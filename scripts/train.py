@@ -168,7 +168,8 @@ def run(args) -> int:
         if os.path.exists(os.path.join(out, "metrics.jsonl")):
             raise ValueError(f"{out} already holds a run; use --resume {out} or another --out")
         # init's program compiles beside the epoch's and the evaluation's, before the state
-        # exists: it is most of what init costs (13 s of 14 on the H100, session V)
+        # exists: it is most of what init costs (on the H100, 13.1 s of init with it in session
+        # V, 0.5 s without it in session W)
         compile_s = algo.compile(seeds=seeds)
         t_init = time.perf_counter()
         state = jax.block_until_ready(algo.init(seeds))

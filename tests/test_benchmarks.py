@@ -537,3 +537,13 @@ def test_committed_cpu_flat_adam_probe_gives_the_quoted_figures():
     assert [r["adam"] for r in rows] == ["tree", "flat", "flat", "tree"]
     assert [round(r["ms_per_step"], 1) for r in rows] == [24.7, 20.5, 20.2, 20.0]
     assert [r["trip_kernels"] for r in rows] == [130, 90, 90, 130]
+
+
+def test_committed_cpu_init_compile_logs_give_the_quoted_figures():
+    """RESULTS.md's row on compiling init ahead quotes these two CPU runs (session W)."""
+    runs = ROOT / "benchmarks" / "runs" / "cpu_session_w"
+    before = (runs / "train_before.log").read_text()
+    after = (runs / "train_after.log").read_text()
+    assert "; init 17.5s" in before and "compiled the epoch and the evaluation in 147.2s" in before
+    assert "in 148.0s (with init); init 0.1s" in after
+    assert "done in 171.5s" in before and "done in 154.4s" in after
