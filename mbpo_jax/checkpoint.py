@@ -11,6 +11,7 @@ import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 
@@ -53,8 +54,8 @@ def restore(directory: str, target: Any, step: int | None = None) -> tuple[int, 
 
     Args:
         directory: checkpoint directory.
-        target: a state of the same structure (e.g. a freshly initialised one); only shapes,
-            dtypes and the tree structure are used.
+        target: a state of the same structure, or its `jax.eval_shape` (which needs no
+            compiled init); only shapes, dtypes and the tree structure are used.
         step: which checkpoint; None for the newest.
 
     Returns:
@@ -78,7 +79,8 @@ def restore(directory: str, target: Any, step: int | None = None) -> tuple[int, 
                 f"checkpoint {step} in {directory!r} is corrupt or does not match this "
                 f"configuration: {type(e).__name__}: {e}"
             ) from e
-    restored = [stored.get(f"{i:05d}", x) for i, x in enumerate(leaves)]
+    # the zero-size leaves were not written (`_payload`): they come from the target
+    restored = [stored.get(f"{i:05d}", jnp.zeros(x.shape, x.dtype)) for i, x in enumerate(leaves)]
     return int(step), jax.tree.unflatten(treedef, restored)
 
 

@@ -146,8 +146,10 @@ def run(args) -> int:
         flush=True,
     )
     if args.resume:
-        # restore with the saved shapes, then grow D_env if the run was extended
-        start_epoch, state = checkpoint.restore(ckpt_dir, MBPO(saved).init(seeds))
+        # restore with the saved shapes (abstract: nothing of init compiles), then grow D_env
+        # if the run was extended
+        template = jax.eval_shape(lambda: MBPO(saved).init(seeds))
+        start_epoch, state = checkpoint.restore(ckpt_dir, template)
         if start_epoch >= num_epochs:
             print(f"run in {out} already has {start_epoch} epochs; raise --total-steps to extend")
             return 0

@@ -29,6 +29,12 @@ def test_round_trip_with_empty_leaves(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     step, got = checkpoint.restore(str(tmp_path), _state(9), step=3)
     assert step == 3 and int(got["step"]) == 7
+    # an abstract target (what `mbpo-train --resume` passes) restores the same arrays
+    step, got = checkpoint.restore(str(tmp_path), jax.eval_shape(_state, 9))
+    assert step == 5
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(_state(1)), strict=True):
+        assert isinstance(a, jax.Array) and a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 # Orbax reads a checkpoint's arrays as concurrent coroutines; when the damaged files make one
