@@ -207,3 +207,24 @@ def test_committed_one_seed_runs_give_the_quoted_figures(path, capsys):
     assert plot_curves.main(args) == 0
     out = capsys.readouterr().out
     assert all(row in out for row in rows)
+
+
+@pytest.mark.parametrize(
+    "envs, last, means",
+    [
+        (25, "| r | 15000 | 305.9 +- 24.7 | 2 |", (217.0, 417.3)),
+        (50, "| r | 15000 | 666.6 +- 365.5 | 2 |", (374.2, 530.8)),
+    ],
+)
+def test_committed_cpu_env_count_checks_give_the_quoted_figures(envs, last, means, capsys):
+    """RESULTS.md's 50-env row quotes these CPU runs (session W, seeds 2 and 3)."""
+    run, config = _committed_run(f"benchmarks/runs/cpu_session_w/ne{envs}_seeds23")
+    quoted = override(preset("hopper-cpu-quick"), [f"num_envs={envs}", "total_steps=15000"])
+    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    assert config["run"]["seeds"] == [2, 3]
+    assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
+    assert last in capsys.readouterr().out
+    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+    evals = [np.mean(r["eval/return_mean"]) for r in records if "eval/return_mean" in r]
+    assert len(evals) == 30
+    assert (round(float(np.mean(evals)), 1), round(float(np.mean(evals[-4:])), 1)) == means
