@@ -23,6 +23,12 @@ loop-carried buffer is a launch that does no arithmetic.
 With --capacity the buffer holds --rows valid rows of a larger capacity, as early in an MBPO
 run (D_env's capacity is the run's total steps): the cost that scales with the capacity, not
 with the data, shows up there.
+
+With --trace DIR each row fits once more under `jax.profiler`, and the row records the device
+time per minibatch step by kernel name (`trace_summary.py`; a CPU trace has no device
+kernels). Keep DIR out of what a GPU call brings back: a trace runs to megabytes.
+
+    python benchmarks/fit_loop.py --rows 20000 --seeds 1 8 --adam flat --trace /tmp/fit_trace
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import os
 import statistics
 import sys
 import time
@@ -44,7 +51,8 @@ from mbpo_jax.logger import write_results
 from mbpo_jax.types import Transition
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sac_update import innermost_loop_kernels  # a sibling script, as sac_inloop.py does
+import trace_summary  # sibling scripts, as sac_inloop.py imports them
+from sac_update import innermost_loop_kernels
 
 OBS, ACT = 11, 3
 
@@ -63,7 +71,14 @@ def _buffer(key, rows: int, capacity: int = 0) -> replay.ReplayBuffer:
 
 
 def time_fit(
-    rows: int, spt: int, seeds: int, epochs: int, repeats: int, capacity: int = 0, adam="tree"
+    rows: int,
+    spt: int,
+    seeds: int,
+    epochs: int,
+    repeats: int,
+    capacity: int = 0,
+    adam="tree",
+    trace_dir: str | None = None,
 ) -> dict:
     # patience above the epoch cap: every member trains exactly `epochs` epochs
     cfg = dataclasses.replace(
@@ -91,6 +106,16 @@ def time_fit(
     n_train = int(m["num_train"][0])
     steps = epochs * -(-n_train // cfg.batch_size)
     s = statistics.median(times)
+    kernels_traced = None
+    if trace_dir:
+        # one more fit under the profiler (untimed: the profiler slows it), its device time
+        # per minibatch step by kernel name
+        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+            jax.block_until_ready(fit(states, bufs, keys))
+        kernels_traced = [
+            {**r, "count": r["count"] / steps, "total_us": r["total_us"] / steps}
+            for r in trace_summary.summarise(trace_dir)
+        ]
     return {
         "rows": rows,
         "capacity": max(rows, capacity),
@@ -106,6 +131,8 @@ def time_fit(
         "trip_kernels": sum(kernels.values()),
         "trip_kernels_by_op": dict(kernels),
         "trip_body": body,
+        # per minibatch step, largest first (with --trace; none on a CPU)
+        "traced_kernels_per_step": kernels_traced,
     }
 
 
@@ -130,6 +157,13 @@ def main(argv=None):
     )
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=None)
+    p.add_argument(
+        "--trace",
+        default=None,
+        metavar="DIR",
+        help="also trace one fit per row under DIR/<row> and list its device time per "
+        "minibatch step by kernel (benchmarks/trace_summary.py)",
+    )
     a = p.parse_args(argv)
     dev = jax.devices()[0]
     print(
@@ -145,7 +179,8 @@ def main(argv=None):
     for n in a.rows:
         for seeds in a.seeds:
             for spt, adam in itertools.product(a.steps_per_trip, a.adam):
-                r = time_fit(n, spt, seeds, a.epochs, a.repeats, a.capacity, adam)
+                trace_dir = a.trace and os.path.join(a.trace, f"r{n}_s{seeds}_t{spt}_{adam}")
+                r = time_fit(n, spt, seeds, a.epochs, a.repeats, a.capacity, adam, trace_dir)
                 rows.append(r)
                 print(
                     f"{n:8d} {seeds:5d} {spt:10d} {adam:>5s} {r['minibatch_steps']:6d} "
@@ -154,6 +189,10 @@ def main(argv=None):
                     f"{r['trip_kernels_by_op'].get('copy', 0):6d}",
                     flush=True,
                 )
+                if trace_dir:
+                    traced = r["traced_kernels_per_step"]
+                    lines = trace_summary.format_rows(traced, 6, unit="a step")
+                    print("\n".join(lines), flush=True)
                 if a.out:
                     write_results(a.out, rows, a)
     return rows

@@ -337,6 +337,45 @@ def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path)
     assert flat["minibatch_steps"] == tree["minibatch_steps"]
     copies = [r["trip_kernels_by_op"].get("copy", 0) for r in (tree, flat)]
     assert copies[1] < copies[0]
+    # --trace: one more fit under the profiler, its trace under DIR/<row>; a CPU trace has no
+    # device process, so no kernel rows
+    (traced,) = bench.main([*flat_args, "--adam", "flat", "--trace", str(tmp_path / "tr")])
+    assert traced["traced_kernels_per_step"] == []
+    found = _load("trace_summary").find_trace(str(tmp_path / "tr" / "r600_s1_t1_flat"))
+    assert found.endswith("perfetto_trace.json.gz")
+
+
+def test_trace_summary_sums_device_kernels_by_name(tmp_path, capsys):
+    import gzip
+
+    summary = _load("trace_summary")
+    events = [
+        {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/host:CPU"}},
+        {"ph": "M", "pid": 7, "name": "process_name", "args": {"name": "/device:GPU:0 H100"}},
+        {"ph": "X", "pid": 1, "name": "host_op", "dur": 500.0},  # host: not counted
+        {"ph": "X", "pid": 7, "name": "gemm", "dur": 3.0},
+        {"ph": "X", "pid": 7, "name": "fusion", "dur": 1.5},
+        {"ph": "X", "pid": 7, "name": "gemm", "dur": 4.0},
+        {"ph": "i", "pid": 7, "name": "marker"},  # an instant event has no duration
+    ]
+    rows = summary.device_time_by_name(events)
+    assert rows == [
+        {"name": "gemm", "count": 2, "total_us": 7.0},
+        {"name": "fusion", "count": 1, "total_us": 1.5},
+    ]
+    run = tmp_path / "plugins" / "profile" / "t"
+    run.mkdir(parents=True)
+    with gzip.open(run / "perfetto_trace.json.gz", "wt") as f:
+        json.dump({"displayTimeUnit": "ns", "traceEvents": events}, f)
+    assert summary.summarise(str(tmp_path)) == rows
+    assert summary.main([str(tmp_path), "--per", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "3.50     1.00  gemm" in out and "4.25     1.50  all 2 names" in out
+    (run / "perfetto_trace.json.gz").write_bytes(b"not gzip")
+    with pytest.raises(ValueError, match="not a readable trace"):
+        summary.summarise(str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="no perfetto_trace"):
+        summary.find_trace(str(tmp_path / "absent"))
 
 
 def test_sac_inloop_reports_the_difference_per_extra_update_and_writes_it(tmp_path):
