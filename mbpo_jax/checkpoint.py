@@ -79,8 +79,12 @@ def restore(directory: str, target: Any, step: int | None = None) -> tuple[int, 
                 f"checkpoint {step} in {directory!r} is corrupt or does not match this "
                 f"configuration: {type(e).__name__}: {e}"
             ) from e
-    # the zero-size leaves were not written (`_payload`): they come from the target
-    restored = [stored.get(f"{i:05d}", jnp.zeros(x.shape, x.dtype)) for i, x in enumerate(leaves)]
+    # the zero-size leaves were not written (`_payload`): they are made empty here (built only
+    # for those, since a default argument would allocate every leaf's size once more)
+    restored = [
+        stored[f"{i:05d}"] if f"{i:05d}" in stored else jnp.zeros(x.shape, x.dtype)
+        for i, x in enumerate(leaves)
+    ]
     return int(step), jax.tree.unflatten(treedef, restored)
 
 
