@@ -29,12 +29,18 @@ time per minibatch step by kernel name (`trace_summary.py`; a CPU trace has no d
 kernels). Keep DIR out of what a GPU call brings back: a trace runs to megabytes.
 
     python benchmarks/fit_loop.py --rows 20000 --seeds 1 8 --adam flat --trace /tmp/fit_trace
+
+--trips says how the vmapped seeds' minibatch loop counts its trips: `batched` (each seed its
+own count, so the loop predicate is batched and XLA selects every loop-carried buffer between
+its old and new value each step) or `shared` (one count over the seed axis, `fit(...,
+axis_name=...)`, as MBPO fits since session X).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import itertools
 import os
 import statistics
@@ -79,6 +85,7 @@ def time_fit(
     capacity: int = 0,
     adam="tree",
     trace_dir: str | None = None,
+    trips: str = "batched",
 ) -> dict:
     # patience above the epoch cap: every member trains exactly `epochs` epochs
     cfg = dataclasses.replace(
@@ -93,7 +100,9 @@ def time_fit(
     states = jax.jit(jax.vmap(model.init))(keys)
     bufs = jax.jit(jax.vmap(lambda k: _buffer(k, rows, capacity)))(keys)
     t0 = time.perf_counter()
-    fit = jax.jit(jax.vmap(model.fit)).lower(states, bufs, keys).compile()
+    axis = "seeds" if trips == "shared" else None
+    fit_fn = jax.vmap(functools.partial(model.fit, axis_name=axis), axis_name="seeds")
+    fit = jax.jit(fit_fn).lower(states, bufs, keys).compile()
     _, m = jax.block_until_ready(fit(states, bufs, keys))
     compile_s = time.perf_counter() - t0
     # the minibatch loop is the fit's innermost while loop: one trip is steps_per_trip steps
@@ -106,21 +115,26 @@ def time_fit(
     n_train = int(m["num_train"][0])
     steps = epochs * -(-n_train // cfg.batch_size)
     s = statistics.median(times)
-    kernels_traced = None
+    kernels_traced = trace_processes = None
     if trace_dir:
         # one more fit under the profiler (untimed: the profiler slows it), its device time
         # per minibatch step by kernel name
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
             jax.block_until_ready(fit(states, bufs, keys))
+        events = trace_summary.load_events(trace_dir)
         kernels_traced = [
             {**r, "count": r["count"] / steps, "total_us": r["total_us"] / steps}
-            for r in trace_summary.summarise(trace_dir)
+            for r in trace_summary.device_time_by_name(events)
         ]
+        # which processes the trace names, so a trace whose devices are named otherwise
+        # still says what it holds
+        trace_processes = trace_summary.process_names(events)
     return {
         "rows": rows,
         "capacity": max(rows, capacity),
         "steps_per_trip": spt,
         "adam": adam,
+        "trips": trips,
         "seeds": seeds,
         "epochs": int(m["epochs"][0]),
         "minibatch_steps": steps,
@@ -133,6 +147,7 @@ def time_fit(
         "trip_body": body,
         # per minibatch step, largest first (with --trace; none on a CPU)
         "traced_kernels_per_step": kernels_traced,
+        "trace_processes": trace_processes,
     }
 
 
@@ -155,6 +170,13 @@ def main(argv=None):
         default=["tree"],
         help="Adam per parameter leaf (tree) or over one flat vector (EnsembleConfig.flat_adam)",
     )
+    p.add_argument(
+        "--trips",
+        nargs="+",
+        choices=["batched", "shared"],
+        default=["batched"],
+        help="each vmapped seed its own minibatch-loop trip count, or one shared count",
+    )
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=None)
     p.add_argument(
@@ -172,18 +194,21 @@ def main(argv=None):
         f"{getattr(dev, 'device_kind', '')}"
     )
     print(
-        f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'adam':>5s} {'steps':>6s} {'fit s':>7s} "
+        f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'adam':>5s} {'trips':>7s} {'steps':>6s} "
+        f"{'fit s':>7s} "
         f"{'ms/step':>8s} {'kernels':>7s} {'copies':>6s}"
     )
     rows = []
     for n in a.rows:
         for seeds in a.seeds:
-            for spt, adam in itertools.product(a.steps_per_trip, a.adam):
-                trace_dir = a.trace and os.path.join(a.trace, f"r{n}_s{seeds}_t{spt}_{adam}")
-                r = time_fit(n, spt, seeds, a.epochs, a.repeats, a.capacity, adam, trace_dir)
+            for spt, adam, trips in itertools.product(a.steps_per_trip, a.adam, a.trips):
+                tag = f"r{n}_s{seeds}_t{spt}_{adam}_{trips}"
+                trace_dir = a.trace and os.path.join(a.trace, tag)
+                r = time_fit(n, spt, seeds, a.epochs, a.repeats, a.capacity, adam, trace_dir, trips)
                 rows.append(r)
                 print(
-                    f"{n:8d} {seeds:5d} {spt:10d} {adam:>5s} {r['minibatch_steps']:6d} "
+                    f"{n:8d} {seeds:5d} {spt:10d} {adam:>5s} {trips:>7s} "
+                    f"{r['minibatch_steps']:6d} "
                     f"{r['fit_s']:7.3f} "
                     f"{r['ms_per_step']:8.3f} {r['trip_kernels']:7d} "
                     f"{r['trip_kernels_by_op'].get('copy', 0):6d}",
@@ -191,7 +216,9 @@ def main(argv=None):
                 )
                 if trace_dir:
                     traced = r["traced_kernels_per_step"]
-                    lines = trace_summary.format_rows(traced, 6, unit="a step")
+                    lines = trace_summary.format_rows(traced, 8, unit="a step")
+                    if not traced:
+                        lines.append(f"trace processes: {r['trace_processes']}")
                     print("\n".join(lines), flush=True)
                 if a.out:
                     write_results(a.out, rows, a)

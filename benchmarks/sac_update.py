@@ -32,10 +32,13 @@ import argparse
 import collections
 import dataclasses
 import functools
+import os
 import re
 import statistics
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -45,6 +48,9 @@ import optax
 from mbpo_jax.logger import write_results
 from mbpo_jax.sac import SAC, SACConfig
 from mbpo_jax.types import Transition
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import trace_summary  # a sibling script
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -291,7 +297,7 @@ def compiled_update_stats(name, cfg, obs, act) -> dict:
     return {"kernels": kernel_count(compiled.as_text()), "flops": float(cost.get("flops", 0.0))}
 
 
-def time_impl(name, cfg, obs, act, seeds, updates, repeats) -> dict:
+def time_impl(name, cfg, obs, act, seeds, updates, repeats, trace_dir=None) -> dict:
     init, update_many = IMPLS[name](cfg, obs, act)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     batches = jax.vmap(lambda k: make_batches(k, updates, cfg.batch_size, obs, act))(keys)
@@ -313,6 +319,15 @@ def time_impl(name, cfg, obs, act, seeds, updates, repeats) -> dict:
         state = jax.block_until_ready(fn(state, batches, key))
         times.append(time.perf_counter() - t0)
     us = 1e6 * statistics.median(times) / updates
+    traced = None
+    if trace_dir:
+        # one more call under the profiler (untimed), its device time per update by kernel
+        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+            state = jax.block_until_ready(fn(state, batches, key))
+        traced = [
+            {**r, "count": r["count"] / updates, "total_us": r["total_us"] / updates}
+            for r in trace_summary.summarise(trace_dir)
+        ]
     return {
         "impl": name,
         "seeds": seeds,
@@ -321,6 +336,7 @@ def time_impl(name, cfg, obs, act, seeds, updates, repeats) -> dict:
         "updates_per_s": seeds * 1e6 / us,
         "compile_s": compile_s,
         "times_s": times,
+        "traced_kernels_per_update": traced,
     }
 
 
@@ -339,6 +355,13 @@ def main(argv=None):
         action="store_true",
         help="also count each update's kernels and XLA's FLOP estimate (compile only)",
     )
+    p.add_argument(
+        "--trace",
+        default=None,
+        metavar="DIR",
+        help="also trace one call per row under DIR/<row> and list its device time per update "
+        "by kernel (benchmarks/trace_summary.py; keep DIR out of what a GPU call brings back)",
+    )
     p.add_argument("--out", type=str, default=None)
     a = p.parse_args(argv)
     cfg = SACConfig(hidden_sizes=tuple(a.hidden), batch_size=a.batch)
@@ -354,11 +377,17 @@ def main(argv=None):
             )
     for seeds in a.seeds:
         for name in a.impls:
-            r = time_impl(name, cfg, a.obs, a.act, seeds, a.updates, a.repeats)
+            trace_dir = a.trace and os.path.join(a.trace, f"{name}_s{seeds}")
+            r = time_impl(name, cfg, a.obs, a.act, seeds, a.updates, a.repeats, trace_dir)
             r["kernels_per_update"] = stats.get(name, {}).get("kernels")
             r["flops_per_update"] = stats.get(name, {}).get("flops")
             rows.append(r)
             print(f"  {name:18s} seeds={seeds}: {r['us_per_update']:9.1f} us/update", flush=True)
+            if trace_dir:
+                lines = trace_summary.format_rows(r["traced_kernels_per_update"], 8, unit="an upd")
+                print("\n".join(lines), flush=True)
+            if a.out:
+                write_results(a.out, rows, a)
 
     dev = jax.devices()[0]
     header = (
@@ -377,6 +406,7 @@ def main(argv=None):
         )
     if a.out:
         write_results(a.out, rows, a)
+    return rows
 
 
 if __name__ == "__main__":

@@ -64,8 +64,29 @@ def device_time_by_name(events: list[dict], device_prefix: str = "/device:") -> 
     return sorted(rows, key=lambda r: (-r["total_us"], r["name"]))
 
 
+def process_names(events: list[dict]) -> list[str]:
+    """The names of the trace's processes, sorted (to see which are devices)."""
+    return sorted(
+        {
+            str(e.get("args", {}).get("name", ""))
+            for e in events
+            if e.get("ph") == "M" and e.get("name") == "process_name"
+        }
+    )
+
+
 def summarise(directory: str) -> list[dict]:
     """`device_time_by_name` of the newest trace under `directory`.
+
+    Raises:
+        FileNotFoundError: no trace there.
+        ValueError: the trace is not readable JSON.
+    """
+    return device_time_by_name(load_events(directory))
+
+
+def load_events(directory: str) -> list[dict]:
+    """The events of the newest trace under `directory`.
 
     Raises:
         FileNotFoundError: no trace there.
@@ -77,8 +98,7 @@ def summarise(directory: str) -> list[dict]:
             trace = json.load(f)
     except (OSError, json.JSONDecodeError) as e:
         raise ValueError(f"{path} is not a readable trace: {e}") from e
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    return device_time_by_name(events)
+    return trace["traceEvents"] if isinstance(trace, dict) else trace
 
 
 def format_rows(

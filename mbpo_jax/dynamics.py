@@ -470,7 +470,11 @@ class DynamicsEnsemble:
     # ----------------------------------------------------------------- fit
 
     def fit(
-        self, state: EnsembleState, buffer: ReplayBuffer, key: PRNGKey
+        self,
+        state: EnsembleState,
+        buffer: ReplayBuffer,
+        key: PRNGKey,
+        axis_name: str | None = None,
     ) -> tuple[EnsembleState, dict[str, jax.Array]]:
         """Trains every member to convergence on the valid rows of `buffer`, in one program.
 
@@ -503,6 +507,12 @@ class DynamicsEnsemble:
             state: current EnsembleState.
             buffer: D_env; rows [0, buffer.size) are used, `terminal` is ignored.
             key: PRNG key.
+            axis_name: the name of a `vmap` axis over seeds that this fit runs under, or None.
+                Given, the seeds share one minibatch-loop trip count (their largest; a seed
+                with fewer minibatches takes masked steps that change nothing), so the loop's
+                predicate is not batched. A batched predicate makes XLA select every
+                loop-carried buffer (parameters and Adam moments of every seed) between its old
+                and new value at each minibatch step. Same results either way.
 
         Returns:
             (new state, metrics) with metrics
@@ -566,6 +576,8 @@ class DynamicsEnsemble:
 
         spt = c.steps_per_trip
         n_trips = (n_batches + spt - 1) // spt
+        if axis_name is not None:
+            n_trips = jax.lax.pmax(n_trips, axis_name)
 
         def run_epoch(params, opt_state, active, k):
             base, offsets, stride = shuffle.affine_orders(k, n_train, (m_count,), bs, cap + 1)

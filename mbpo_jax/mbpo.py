@@ -44,6 +44,10 @@ from mbpo_jax.rollout import branched_rollout, rollout_length
 from mbpo_jax.sac import SAC, SACState
 from mbpo_jax.types import Transition
 
+# The name of the vmap axis over seeds around the model phase: the seeds' fits share their
+# minibatch loop's trip count over it (`DynamicsEnsemble.fit`'s `axis_name`).
+SEED_AXIS = "seeds"
+
 Metrics = dict[str, jax.Array]
 
 
@@ -179,7 +183,7 @@ class MBPO:
         return s.replace(key=key), {**fit_metrics, **roll_metrics}
 
     def _fit(self, s: SeedState, key: jax.Array) -> tuple[SeedState, Metrics]:
-        model_state, fit_metrics = self.model.fit(s.model, s.env_buffer, key)
+        model_state, fit_metrics = self.model.fit(s.model, s.env_buffer, key, SEED_AXIS)
         metrics = {f"model/{n}": _scalar(v) for n, v in _as_dict(fit_metrics).items()}
         return s.replace(model=model_state), metrics
 
@@ -368,7 +372,7 @@ class MBPO:
         the epoch's chunks.
         """
         cfg = self.config
-        vmap_seeds = functools.partial(jax.vmap, in_axes=(0, None))
+        vmap_seeds = functools.partial(jax.vmap, in_axes=(0, None), axis_name=SEED_AXIS)
 
         def step_fn(carry, _):
             seeds, step = carry
@@ -426,7 +430,7 @@ class MBPO:
             lambda s: jax.lax.scan(lambda s, _: learn_step(s), s, None, length=1), state.seeds
         )
         sac_zeros = jax.tree.map(lambda x: jnp.zeros((chunk, *x.shape[1:]), x.dtype), sac_shape)
-        model_phase = functools.partial(jax.vmap, in_axes=(0, None))(self._model_phase)
+        model_phase = jax.vmap(self._model_phase, in_axes=(0, None), axis_name=SEED_AXIS)
 
         def chunk_fn(carry, _):
             seeds, step = carry
@@ -539,7 +543,7 @@ class MBPO:
         sac_step = per_step(lambda s: self._sac_phase(s)[0])
         fns = {
             "env": (jax.jit(env_step), ()),
-            "model_fit": (jax.jit(jax.vmap(fit_only)), ()),
+            "model_fit": (jax.jit(jax.vmap(fit_only, axis_name=SEED_AXIS)), ()),
             "rollout": (jax.jit(jax.vmap(rollout_only, in_axes=(0, None))), (k,)),
             "sac": (jax.jit(jax.vmap(sac_step)), ()),
         }

@@ -302,6 +302,25 @@ def test_kernel_count_counts_launches_not_fused_or_control_ops():
     assert bench.innermost_loop_kernels(nested) == ("inner", {"sine": 1, "cosine": 1})
 
 
+def test_sac_update_times_rows_and_traces_each(tmp_path):
+    bench = _load("sac_update")
+    out = tmp_path / "sac.json"
+    args = "--updates 3 --repeats 1 --seeds 1 2 --impls project floor --hidden 16 16 --batch 16"
+    rows = bench.main([*args.split(), "--trace", str(tmp_path / "tr"), "--out", str(out)])
+    assert [(r["impl"], r["seeds"]) for r in rows] == [
+        ("project", 1),
+        ("floor", 1),
+        ("project", 2),
+        ("floor", 2),
+    ]
+    assert all(r["us_per_update"] > 0 for r in rows)
+    assert rows[2]["us_per_seed_update"] == pytest.approx(rows[2]["us_per_update"] / 2)
+    # a CPU trace has no device process, so no kernel rows; each row has its own trace
+    assert all(r["traced_kernels_per_update"] == [] for r in rows)
+    assert _load("trace_summary").find_trace(str(tmp_path / "tr" / "floor_s2"))
+    assert json.loads(out.read_text())["rows"] == rows
+
+
 def test_update_stats_see_the_fused_passes_extra_flops_in_fewer_kernels():
     from mbpo_jax.sac import SACConfig
 
@@ -341,8 +360,15 @@ def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path)
     # device process, so no kernel rows
     (traced,) = bench.main([*flat_args, "--adam", "flat", "--trace", str(tmp_path / "tr")])
     assert traced["traced_kernels_per_step"] == []
-    found = _load("trace_summary").find_trace(str(tmp_path / "tr" / "r600_s1_t1_flat"))
+    assert any(name.startswith("/host:") for name in traced["trace_processes"])
+    found = _load("trace_summary").find_trace(str(tmp_path / "tr" / "r600_s1_t1_flat_batched"))
     assert found.endswith("perfetto_trace.json.gz")
+    # --trips shared: the seeds' minibatch loop counts its trips once over the seed axis; the
+    # same steps and the same kernels
+    two = ["--rows", "600", "--epochs", "1", "--repeats", "1", "--steps-per-trip", "1"]
+    batched, shared = bench.main([*two, "--seeds", "2", "--trips", "batched", "shared"])
+    assert (batched["trips"], shared["trips"]) == ("batched", "shared")
+    assert shared["minibatch_steps"] == batched["minibatch_steps"] == 2
 
 
 def test_trace_summary_sums_device_kernels_by_name(tmp_path, capsys):
@@ -368,6 +394,10 @@ def test_trace_summary_sums_device_kernels_by_name(tmp_path, capsys):
     with gzip.open(run / "perfetto_trace.json.gz", "wt") as f:
         json.dump({"displayTimeUnit": "ns", "traceEvents": events}, f)
     assert summary.summarise(str(tmp_path)) == rows
+    assert summary.process_names(summary.load_events(str(tmp_path))) == [
+        "/device:GPU:0 H100",
+        "/host:CPU",
+    ]
     assert summary.main([str(tmp_path), "--per", "2"]) == 0
     out = capsys.readouterr().out
     assert "3.50     1.00  gemm" in out and "4.25     1.50  all 2 names" in out

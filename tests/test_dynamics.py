@@ -5,6 +5,7 @@ probabilistic model (module fixture) serves several tests and a tiny config the 
 """
 
 import dataclasses
+import functools
 
 import chex
 import jax
@@ -319,6 +320,55 @@ def test_flat_adam_fits_as_the_per_leaf_adam_does():
     np.testing.assert_allclose(m["train_loss_per_member"], ref_m["train_loss_per_member"], 1e-6)
     assert int(m["epochs"]) == int(ref_m["epochs"])
     np.testing.assert_array_equal(got.elites, ref.elites)
+
+
+def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone():
+    """`fit(..., axis_name)` under a seed vmap: one trip count (the largest) for all seeds.
+
+    Seeds of different data sizes (200 and 120 rows: 10 and 6 minibatches of 16) must each fit
+    as they do alone; the smaller one's extra trips are masked steps.
+    """
+    t = _tiny()
+    model = t["model"]
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    states = jax.vmap(model.init)(keys)
+    bufs = jax.tree.map(lambda a, b: jnp.stack([a, b]), _tiny_buffer(200), _tiny_buffer(120))
+    fit_keys = jax.random.split(jax.random.key(7), 2)
+
+    def shared(state, buf, key):
+        return model.fit(state, buf, key, axis_name="s")
+
+    got, m = jax.jit(jax.vmap(shared, axis_name="s"))(states, bufs, fit_keys)
+    for i in range(2):
+        pick = functools.partial(jax.tree.map, lambda x, i=i: x[i])
+        ref, ref_m = t["fit"](pick(states), pick(bufs), fit_keys[i])
+        chex.assert_trees_all_close(pick(got), ref, atol=1e-6)
+        assert int(m["epochs"][i]) == int(ref_m["epochs"])
+        np.testing.assert_allclose(
+            m["train_loss_per_member"][i], ref_m["train_loss_per_member"], rtol=1e-5
+        )
+    assert int(m["num_train"][0]) != int(m["num_train"][1])
+
+    # the predicates' shapes: the epoch loop stays per seed, the minibatch loop is shared
+    def predicates(fn):
+        jaxpr = jax.make_jaxpr(jax.vmap(fn, axis_name="s"))(states, bufs, fit_keys).jaxpr
+        found = []
+
+        def walk(j):
+            for eqn in j.eqns:
+                if eqn.primitive.name == "while":
+                    found.append(eqn.params["cond_jaxpr"].jaxpr.outvars[0].aval.shape)
+                for value in eqn.params.values():
+                    for sub in value if isinstance(value, tuple) else (value,):
+                        sub = getattr(sub, "jaxpr", sub)  # a ClosedJaxpr's own jaxpr
+                        if hasattr(sub, "eqns"):
+                            walk(sub)
+
+        walk(jaxpr)
+        return found
+
+    assert predicates(shared) == [(2,), ()]
+    assert predicates(model.fit) == [(2,), (2,)]
 
 
 def test_jit_and_non_jit_agree():
