@@ -33,7 +33,8 @@ kernels). Keep DIR out of what a GPU call brings back: a trace runs to megabytes
 --trips says how the vmapped seeds' minibatch loop counts its trips: `batched` (each seed its
 own count, so the loop predicate is batched and XLA selects every loop-carried buffer between
 its old and new value each step) or `shared` (one count over the seed axis, `fit(...,
-axis_name=...)`, as MBPO fits since session X).
+axis_name=...)`, as MBPO fits since session X). --holdout-chunk sets
+`EnsembleConfig.holdout_chunk` (0: the whole padded holdout in one pass after each epoch).
 """
 
 from __future__ import annotations
@@ -86,6 +87,7 @@ def time_fit(
     adam="tree",
     trace_dir: str | None = None,
     trips: str = "batched",
+    holdout_chunk: int = EnsembleConfig.holdout_chunk,
 ) -> dict:
     # patience above the epoch cap: every member trains exactly `epochs` epochs
     cfg = dataclasses.replace(
@@ -94,6 +96,7 @@ def time_fit(
         patience=epochs + 1,
         steps_per_trip=spt,
         flat_adam=adam == "flat",
+        holdout_chunk=holdout_chunk,
     )
     model = DynamicsEnsemble(cfg, OBS, ACT)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
@@ -135,6 +138,7 @@ def time_fit(
         "steps_per_trip": spt,
         "adam": adam,
         "trips": trips,
+        "holdout_chunk": holdout_chunk,
         "seeds": seeds,
         "epochs": int(m["epochs"][0]),
         "minibatch_steps": steps,
@@ -177,6 +181,13 @@ def main(argv=None):
         default=["batched"],
         help="each vmapped seed its own minibatch-loop trip count, or one shared count",
     )
+    p.add_argument(
+        "--holdout-chunk",
+        type=int,
+        nargs="+",
+        default=[EnsembleConfig.holdout_chunk],
+        help="holdout rows evaluated per trip after each epoch (0: all in one pass)",
+    )
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=None)
     p.add_argument(
@@ -194,20 +205,23 @@ def main(argv=None):
         f"{getattr(dev, 'device_kind', '')}"
     )
     print(
-        f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'adam':>5s} {'trips':>7s} {'steps':>6s} "
-        f"{'fit s':>7s} "
+        f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'adam':>5s} {'trips':>7s} {'chunk':>5s} "
+        f"{'steps':>6s} {'fit s':>7s} "
         f"{'ms/step':>8s} {'kernels':>7s} {'copies':>6s}"
     )
     rows = []
     for n in a.rows:
         for seeds in a.seeds:
-            for spt, adam, trips in itertools.product(a.steps_per_trip, a.adam, a.trips):
-                tag = f"r{n}_s{seeds}_t{spt}_{adam}_{trips}"
+            grid = itertools.product(a.steps_per_trip, a.adam, a.trips, a.holdout_chunk)
+            for spt, adam, trips, chunk in grid:
+                tag = f"r{n}_s{seeds}_t{spt}_{adam}_{trips}_h{chunk}"
                 trace_dir = a.trace and os.path.join(a.trace, tag)
-                r = time_fit(n, spt, seeds, a.epochs, a.repeats, a.capacity, adam, trace_dir, trips)
+                r = time_fit(
+                    n, spt, seeds, a.epochs, a.repeats, a.capacity, adam, trace_dir, trips, chunk
+                )
                 rows.append(r)
                 print(
-                    f"{n:8d} {seeds:5d} {spt:10d} {adam:>5s} {trips:>7s} "
+                    f"{n:8d} {seeds:5d} {spt:10d} {adam:>5s} {trips:>7s} {chunk:5d} "
                     f"{r['minibatch_steps']:6d} "
                     f"{r['fit_s']:7.3f} "
                     f"{r['ms_per_step']:8.3f} {r['trip_kernels']:7d} "

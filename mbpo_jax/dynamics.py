@@ -128,6 +128,14 @@ class EnsembleConfig:
             flat`, benchmarks/RESULTS.md, session W); the CPU's step is as fast either way.
             Default True; False is the per-leaf Adam of runs saved before the default changed
             (structure; the result is the same up to float rounding).
+        holdout_chunk: holdout rows evaluated per trip of the holdout loop, which runs only
+            ceil(holdout rows / holdout_chunk) trips: early in a run the holdout holds a few
+            hundred rows, but its static size is set by the buffer's capacity (max_holdout =
+            5,000 rows for a capacity of 25,000 or more), and evaluating every member on all
+            of them after each epoch cost 0.03 ms a minibatch step at 1 seed and 0.2 ms at 8
+            seeds on the H100 when an epoch was 7 steps (`benchmarks/fit_loop.py --capacity`,
+            benchmarks/RESULTS.md, session X). 0: the whole padded holdout in one pass
+            (structure; the result is the same up to float rounding).
     """
 
     num_members: int = 7
@@ -148,6 +156,7 @@ class EnsembleConfig:
     logvar_bound_penalty: float = 0.01
     steps_per_trip: int = 1
     flat_adam: bool = True
+    holdout_chunk: int = 1024
 
     def validate(self) -> None:
         """Raises ValueError naming the first invalid field."""
@@ -169,6 +178,8 @@ class EnsembleConfig:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.steps_per_trip < 1:
             raise ValueError(f"steps_per_trip must be >= 1, got {self.steps_per_trip}")
+        if self.holdout_chunk < 0:
+            raise ValueError(f"holdout_chunk must be >= 0, got {self.holdout_chunk}")
         if self.max_epochs < 1:
             raise ValueError(f"max_epochs must be >= 1, got {self.max_epochs}")
         if self.max_holdout < 0:
@@ -433,6 +444,44 @@ class DynamicsEnsemble:
         per_row = jnp.mean(jnp.square(mean - y), axis=-1)
         return jnp.sum(per_row * weights, axis=-1) / jnp.maximum(jnp.sum(weights), 1.0)
 
+    def _holdout_mse(
+        self,
+        params: Params,
+        x: jax.Array,
+        y: jax.Array,
+        count: jax.Array,
+        chunk: int,
+        axis_name: str | None = None,
+    ) -> jax.Array:
+        """float32 [M] MSE of every member's mean on the first `count` rows of x [H, I], y [H, T].
+
+        With chunk = K > 0, H must be a multiple of K (`fit` pads it) and the rows are
+        evaluated K at a time, ceil(count / K) chunks (the largest over `axis_name`'s seeds
+        when given, so the loop's predicate is not batched): rows past the last chunk that
+        holds one of the `count` rows cost nothing. K = 0: all H rows in one pass.
+        """
+        k = chunk
+        if k == 0:
+            return self._mse(params, x, y, (jnp.arange(x.shape[0]) < count).astype(jnp.float32))
+        if x.shape[0] % k:
+            raise ValueError(f"holdout rows {x.shape[0]} are not a multiple of {k}")
+        trips = (count + k - 1) // k
+        if axis_name is not None:
+            trips = jax.lax.pmax(trips, axis_name)
+
+        def body(carry):
+            i, total = carry
+            xb = jax.lax.dynamic_slice_in_dim(x, i * k, k)
+            yb = jax.lax.dynamic_slice_in_dim(y, i * k, k)
+            mean, _ = jax.vmap(lambda p: self.net.apply(p, xb))(params)
+            per_row = jnp.mean(jnp.square(mean - yb), axis=-1)  # [M, K]
+            w = (i * k + jnp.arange(k) < count).astype(jnp.float32)
+            return i + 1, total + per_row @ w
+
+        init = (jnp.zeros_like(trips), jnp.zeros((self.config.num_members,), jnp.float32))
+        _, total = jax.lax.while_loop(lambda c: c[0] < trips, body, init)
+        return total / jnp.maximum(count, 1).astype(jnp.float32)
+
     def sgd_step(
         self,
         params: Params,
@@ -490,7 +539,8 @@ class DynamicsEnsemble:
            over the holdout split's uniform shuffle, `mbpo_jax/shuffle.py`), in minibatches of
            `batch_size` rows (the last one partial, masked) -> one Adam step per minibatch for
            all members at once, taken `steps_per_trip` at a time.
-        4. After each epoch, holdout MSE per member (normalised targets, all T dims). A member
+        4. After each epoch, holdout MSE per member (normalised targets, all T dims; only the
+           holdout's `holdout_chunk`-row chunks that hold valid rows are evaluated). A member
            whose MSE improved by more than `improvement_threshold` relative to its best keeps a
            snapshot; after `patience` epochs without such an improvement it stops training.
            The best starts at the MSE of the incoming params, so a fit never makes a member
@@ -509,10 +559,11 @@ class DynamicsEnsemble:
             key: PRNG key.
             axis_name: the name of a `vmap` axis over seeds that this fit runs under, or None.
                 Given, the seeds share one minibatch-loop trip count (their largest; a seed
-                with fewer minibatches takes masked steps that change nothing), so the loop's
-                predicate is not batched. A batched predicate makes XLA select every
-                loop-carried buffer (parameters and Adam moments of every seed) between its old
-                and new value at each minibatch step. Same results either way.
+                with fewer minibatches takes masked steps that change nothing), and one
+                holdout-loop trip count, so those loops' predicates are not batched. A batched
+                predicate makes XLA select every loop-carried buffer (parameters and Adam
+                moments of every seed) between its old and new value at each trip. Same
+                results either way.
 
         Returns:
             (new state, metrics) with metrics
@@ -557,8 +608,13 @@ class DynamicsEnsemble:
         h_rows = self._holdout_rows(cap)
         hold_idx = perm[:h_rows]  # training rows when n_hold == 0
         hold_count = jnp.where(n_hold > 0, n_hold, jnp.minimum(n_train, h_rows))
-        hold_w = (jnp.arange(h_rows) < hold_count).astype(jnp.float32)
+        chunk = min(c.holdout_chunk, h_rows)
+        if chunk:  # padded to whole chunks; the pad rows are never counted
+            hold_idx = jnp.pad(hold_idx, (0, -h_rows % chunk))
         xh, yh = xn[hold_idx], yn[hold_idx]
+
+        def holdout_mse(params):
+            return self._holdout_mse(params, xh, yh, hold_count, chunk, axis_name)
 
         # Per-member index pools: the training rows, or a bootstrap resample of them.
         if c.bootstrap:
@@ -617,7 +673,7 @@ class DynamicsEnsemble:
             params, opt_state, epoch_loss = run_epoch(params, opt_state, active, k)
             loss = jnp.where(active, epoch_loss, loss)
             m_epochs = m_epochs + active.astype(jnp.int32)
-            mse = self._mse(params, xh, yh, hold_w)
+            mse = holdout_mse(params)
             # MBPO `_save_best`: relative improvement (best - mse) / best > threshold.
             improved = active & ((best_mse - mse) > c.improvement_threshold * best_mse)
             best = _select_members(improved, params, best)
@@ -626,7 +682,7 @@ class DynamicsEnsemble:
             active = active & (since < c.patience)
             return epoch + 1, key, params, opt_state, best, best_mse, active, since, loss, m_epochs
 
-        init_mse = self._mse(state.params, xh, yh, hold_w)
+        init_mse = holdout_mse(state.params)
         carry = (
             jnp.int32(0),
             k_loop,

@@ -322,6 +322,43 @@ def test_flat_adam_fits_as_the_per_leaf_adam_does():
     np.testing.assert_array_equal(got.elites, ref.elites)
 
 
+def test_holdout_mse_in_chunks_equals_one_pass_and_skips_chunks_past_the_count():
+    model = DynamicsEnsemble(dataclasses.replace(TINY_CFG, holdout_chunk=16), 2, 1)
+    params = model.init(jax.random.PRNGKey(0)).params
+    kx, ky = jax.random.split(jax.random.PRNGKey(1))
+    x = jax.random.normal(kx, (64, 3))
+    y = jax.random.normal(ky, (64, model.target_size))
+    # independent reference: each member's mean on the first `count` rows, numpy MSE
+    means = np.asarray(jax.vmap(lambda p: model.net.apply(p, x))(params)[0])
+    for count in (0, 1, 16, 17, 50, 64):
+        want = np.mean((means[:, :count] - np.asarray(y)[:count]) ** 2, axis=(1, 2))
+        for chunk in (0, 16, 32):
+            got = jax.jit(model._holdout_mse, static_argnums=4)(params, x, y, count, chunk)
+            np.testing.assert_allclose(got, want if count else 0.0, rtol=1e-5, atol=1e-7)
+    # rows past the last chunk that holds a counted row are not evaluated: NaN there is unseen
+    poisoned = x.at[32:].set(jnp.nan)
+    got = model._holdout_mse(params, poisoned, y, 20, 16)
+    want = np.mean((means[:, :20] - np.asarray(y)[:20]) ** 2, axis=(1, 2))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert np.isnan(model._holdout_mse(params, poisoned, y, 20, 0)).all()
+    with pytest.raises(ValueError, match="not a multiple of 16"):
+        model._holdout_mse(params, x[:40], y[:40], 20, 16)
+
+
+def test_holdout_chunks_change_the_fit_only_by_rounding():
+    """The tiny buffer's 51 holdout slots in chunks of 16 (4 trips) or in one pass: one fit."""
+    t = _tiny()
+    buf = _tiny_buffer(200)
+    state = _jit(t["model"], "init")(jax.random.PRNGKey(0))
+    ref, ref_m = t["fit"](state, buf, jax.random.key(7))  # TINY_CFG: one chunk of all 51
+    for chunk in (16, 0):
+        model = DynamicsEnsemble(dataclasses.replace(TINY_CFG, holdout_chunk=chunk), 2, 1)
+        got, m = jax.jit(model.fit)(state, buf, jax.random.key(7))
+        chex.assert_trees_all_close(got, ref, atol=1e-6)
+        assert int(m["epochs"]) == int(ref_m["epochs"])
+        np.testing.assert_allclose(m["holdout_mse"], ref_m["holdout_mse"], rtol=1e-5)
+
+
 def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone():
     """`fit(..., axis_name)` under a seed vmap: one trip count (the largest) for all seeds.
 
@@ -349,7 +386,8 @@ def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone():
         )
     assert int(m["num_train"][0]) != int(m["num_train"][1])
 
-    # the predicates' shapes: the epoch loop stays per seed, the minibatch loop is shared
+    # the predicates' shapes: the epoch loop stays per seed; the holdout loops (before the
+    # epochs and in each) and the minibatch loop are shared
     def predicates(fn):
         jaxpr = jax.make_jaxpr(jax.vmap(fn, axis_name="s"))(states, bufs, fit_keys).jaxpr
         found = []
@@ -367,8 +405,8 @@ def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone():
         walk(jaxpr)
         return found
 
-    assert predicates(shared) == [(2,), ()]
-    assert predicates(model.fit) == [(2,), (2,)]
+    assert predicates(shared) == [(), (2,), (), ()]
+    assert predicates(model.fit) == [(2,)] * 4
 
 
 def test_jit_and_non_jit_agree():
