@@ -602,6 +602,133 @@ def test_committed_h100_profiles_of_session_w_give_the_quoted_figures():
     assert round(split["mean_abs_residual_s"], 3) == 0.058
 
 
+PROFILES_X = ROOT / "benchmarks" / "runs" / "h100_profiles_session_x"
+
+
+def test_committed_h100_profiles_of_session_x_give_the_quoted_figures():
+    """RESULTS.md (session X) quotes these result files; recompute its figures from them."""
+    assert "H100" in (PROFILES_X / "gpu.txt").read_text()
+
+    def step(row):
+        return round(row["ms_per_step"], 3)
+
+    def traced(row):
+        return round(sum(k["total_us"] for k in row["traced_kernels_per_step"]), 1)
+
+    # the fit step at 1 and 8 seeds, batched and shared trip counts, traced by kernel
+    fit = _rows(PROFILES_X / "fit_seeds.json")
+    assert [(r["rows"], r["seeds"], r["trips"]) for r in fit] == [
+        (n, s, t) for n in (2000, 20000) for s in (1, 8) for t in ("batched", "shared")
+    ]
+    assert [step(r) for r in fit] == [0.200, 0.199, 0.603, 0.599, 0.162, 0.162, 0.538, 0.539]
+    assert [traced(r) for r in fit] == [183.6, 183.6, 583.5, 581.2, 163.5, 163.5, 546.5, 547.1]
+    assert all(abs(traced(r) / (1e3 * r["ms_per_step"]) - 1) < 0.1 for r in fit)
+    assert all("/device:GPU:0" in r["trace_processes"] for r in fit)
+    top = {k["name"]: round(k["total_us"], 1) for k in fit[3]["traced_kernels_per_step"][:8]}
+    assert top["loop_concatenate_fusion"] == 73.6 and top["memcpy32_post"] == 71.3
+    assert top["input_add_reduce_fusion_3"] == 58.4 and top["loop_select_fusion"] == 47.1
+    gemms = sorted((v for k, v in top.items() if "gemm" in k), reverse=True)
+    assert gemms == [63.5, 58.9, 53.3]
+    one = fit[0]["traced_kernels_per_step"]
+    assert round(max(k["total_us"] for k in one), 1) == 21.6
+    # at D_env's run capacity the 5,000-row holdout is evaluated after every epoch
+    cap = _rows(PROFILES_X / "fit_seeds_cap.json")
+    assert [(r["capacity"], r["seeds"], step(r), traced(r)) for r in cap] == [
+        (125_000, 1, 0.234, 213.2),
+        (125_000, 8, 0.816, 799.4),
+    ]
+    hold = {k["name"]: k for k in cap[1]["traced_kernels_per_step"]}
+    big = max(hold.values(), key=lambda k: k["total_us"])
+    assert big["name"].startswith("sm90_xmma_gemm")
+    assert round(big["total_us"], 1) == 87.8 and round(big["count"] * 35) == 18
+    assert round(hold["loop_multiply_fusion_7"]["total_us"], 1) == 63.6
+    assert round(hold["loop_multiply_fusion_13"]["total_us"], 1) == 26.3
+    # per-leaf against flat Adam at that capacity
+    adam = _rows(PROFILES_X / "fit_adam_cap.json")
+    assert [(r["rows"], r["seeds"], r["adam"]) for r in adam] == [
+        (n, s, a) for n in (2000, 20000) for s in (1, 8) for a in ("tree", "flat")
+    ]
+    assert [step(r) for r in adam] == [0.269, 0.230, 0.726, 0.822, 0.189, 0.163, 0.438, 0.544]
+    assert [r["trip_kernels"] for r in adam] == [64, 53, 41, 44, 64, 53, 41, 44]
+    assert [r["trip_kernels_by_op"].get("copy", 0) for r in adam] == [12, 1, 0, 2] * 2
+    # the SAC update traced by kernel
+    sac = _rows(PROFILES_X / "sac_trace.json")
+    assert [(r["impl"], r["seeds"], round(r["us_per_update"], 1)) for r in sac] == [
+        ("project", 1, 93.3),
+        ("floor", 1, 116.7),
+        ("project", 8, 192.8),
+        ("floor", 8, 227.8),
+    ]
+
+    def sac_split(r):
+        k = r["traced_kernels_per_update"]
+        products = sum(x["total_us"] for x in k if "gemm" in x["name"] or "dot" in x["name"])
+        total, kernels = sum(x["total_us"] for x in k), sum(x["count"] for x in k)
+        return round(total, 1), round(products, 1), round(kernels, 1)
+
+    assert [sac_split(r) for r in sac] == [
+        (106.1, 42.5, 59.0),
+        (134.4, 52.2, 77.0),
+        (209.7, 100.7, 54.1),
+        (244.8, 126.6, 64.0),
+    ]
+    assert round(sac[2]["us_per_update"] / sac[0]["us_per_update"], 2) == 2.07
+    # the 50-env epochs: 1 and 8 seeds, the line search 4:1, per-leaf Adam at 8 seeds
+    names = ["e50_seeds1", "e50_seeds1_ls1", "e50_seeds8", "e50_seeds8_ls1"]
+    names += ["e50_seeds8_tree", "e50_seeds8_ls1_tree"]
+    ep = {n: _rows(PROFILES_X / f"{n}.json")[0] for n in names}
+    assert {n: [round(e, 2) for e in r["epoch_s_all"]] for n, r in ep.items()} == {
+        "e50_seeds1": [3.02, 3.64, 3.53],
+        "e50_seeds1_ls1": [2.86, 3.58, 3.30],
+        "e50_seeds8": [5.81, 8.32, 9.10],
+        "e50_seeds8_ls1": [6.24, 8.39, 8.92],
+        "e50_seeds8_tree": [6.15, 7.76, 8.34],
+        "e50_seeds8_ls1_tree": [5.63, 7.85, 8.55],
+    }
+    assert {n: r["fit_steps"] for n, r in ep.items()} == {
+        "e50_seeds1": [705, 4016, 3696],
+        "e50_seeds1_ls1": [770, 4216, 3234],
+        "e50_seeds8": [1265, 3992, 5346],
+        "e50_seeds8_ls1": [1550, 5320, 6193],
+        "e50_seeds8_tree": [1770, 3664, 5720],
+        "e50_seeds8_ls1_tree": [1210, 3672, 5940],
+    }
+    assert sorted({round(r["compile_s"], 1) for r in ep.values()}) == [
+        119.9,
+        124.9,
+        130.3,
+        131.8,
+        133.6,
+    ]
+    assert {round(r["peak_gib"], 2) for r in ep.values()} == {1.03, 7.43}
+    bench = _load("profile_epoch")
+    for group, fixed, ms, residual in [
+        (["e50_seeds1", "e50_seeds1_ls1"], [2.86, 2.72], 0.192, 0.028),
+        (["e50_seeds8", "e50_seeds8_ls1"], [5.35, 4.91], 0.676, 0.229),
+        (["e50_seeds8_tree", "e50_seeds8_ls1_tree"], [5.22, 5.21], 0.592, 0.281),
+    ]:
+        split = bench.combine([str(PROFILES_X / f"{n}.json") for n in group])
+        assert [round(r["fixed_s"], 2) for r in split["rows"]] == fixed
+        assert [round(v, 3) for v in split["ms_per_fit_step"].values()] == [ms]
+        assert round(split["mean_abs_residual_s"], 3) == residual
+    ratios = {
+        ("e50_seeds1", "e50_seeds8"): [1.93, 2.29, 2.58],
+        ("e50_seeds1", "e50_seeds8_tree"): [2.04, 2.13, 2.36],
+        ("e50_seeds1_ls1", "e50_seeds8_ls1"): [2.18, 2.34, 2.70],
+        ("e50_seeds1_ls1", "e50_seeds8_ls1_tree"): [1.97, 2.19, 2.59],
+    }
+    for (a, b), want in ratios.items():
+        got = [y / x for x, y in zip(ep[a]["epoch_s_all"], ep[b]["epoch_s_all"], strict=True)]
+        assert [round(r, 2) for r in got] == want
+    # the chunked holdout on this CPU
+    cpu = _rows(ROOT / "benchmarks" / "runs" / "cpu_session_x" / "fit_holdout.json")
+    assert [(r["holdout_chunk"], r["capacity"]) for r in cpu] == [(1024, 125_000), (0, 125_000)]
+    assert [(round(r["fit_s"], 3), round(r["ms_per_step"], 1)) for r in cpu] == [
+        (0.752, 35.8),
+        (0.797, 38.0),
+    ]
+
+
 def test_committed_cpu_flat_adam_probe_gives_the_quoted_figures():
     """RESULTS.md's flat Adam row quotes this CPU probe (session W): alternated, 5 repeats."""
     rows = _rows(ROOT / "benchmarks" / "runs" / "cpu_session_w" / "fit_adam.json")
