@@ -210,6 +210,36 @@ def test_committed_one_seed_runs_give_the_quoted_figures(path, capsys):
 
 
 @pytest.mark.parametrize(
+    "physics, last, means",
+    [
+        ("ls8", "| r | 15000 | 305.9 +- 24.7 | 2 |", (217.0, 417.3)),
+        ("ls1", "| r | 15000 | 1001.3 +- 3.3 | 2 |", (295.9, 751.9)),
+    ],
+)
+def test_committed_cpu_line_search_checks_give_the_quoted_figures(physics, last, means, capsys):
+    """RESULTS.md's line-search row quotes these CPU runs (session X, seeds 2 and 3)."""
+    run, config = _committed_run(f"benchmarks/runs/cpu_session_x/ne25_seeds23_{physics}")
+    sets = ["num_envs=25", "total_steps=15000"]
+    sets += ["physics=solver 4:1"] if physics == "ls1" else []
+    quoted = override(preset("hopper-cpu-quick"), sets)
+    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    assert config["run"]["seeds"] == [2, 3]
+    assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
+    assert last in capsys.readouterr().out
+    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+    evals = [r["eval/return_mean"] for r in records if "eval/return_mean" in r]
+    assert len(evals) == 30
+    means_of_seeds = [float(np.mean(e)) for e in evals]
+    got = (round(float(np.mean(means_of_seeds)), 1), round(float(np.mean(means_of_seeds[-4:])), 1))
+    assert got == means
+    if physics == "ls8":
+        # today's code repeats session W's run of the same command exactly
+        before_run, _ = _committed_run("benchmarks/runs/cpu_session_w/ne25_seeds23")
+        before = plot_curves.read_records(os.path.join(before_run, "metrics.jsonl"))
+        assert [r["eval/return_mean"] for r in before if "eval/return_mean" in r] == evals
+
+
+@pytest.mark.parametrize(
     "envs, last, means",
     [
         (25, "| r | 15000 | 305.9 +- 24.7 | 2 |", (217.0, 417.3)),
