@@ -460,22 +460,21 @@ class DynamicsEnsemble:
         when given, so the loop's predicate is not batched): rows past the last chunk that
         holds one of the `count` rows cost nothing. K = 0: all H rows in one pass.
         """
-        k = chunk
-        if k == 0:
+        if chunk == 0:
             return self._mse(params, x, y, (jnp.arange(x.shape[0]) < count).astype(jnp.float32))
-        if x.shape[0] % k:
-            raise ValueError(f"holdout rows {x.shape[0]} are not a multiple of {k}")
-        trips = (count + k - 1) // k
+        if x.shape[0] % chunk:
+            raise ValueError(f"holdout rows {x.shape[0]} are not a multiple of {chunk}")
+        trips = (count + chunk - 1) // chunk
         if axis_name is not None:
             trips = jax.lax.pmax(trips, axis_name)
 
         def body(carry):
             i, total = carry
-            xb = jax.lax.dynamic_slice_in_dim(x, i * k, k)
-            yb = jax.lax.dynamic_slice_in_dim(y, i * k, k)
+            xb = jax.lax.dynamic_slice_in_dim(x, i * chunk, chunk)
+            yb = jax.lax.dynamic_slice_in_dim(y, i * chunk, chunk)
             mean, _ = jax.vmap(lambda p: self.net.apply(p, xb))(params)
-            per_row = jnp.mean(jnp.square(mean - yb), axis=-1)  # [M, K]
-            w = (i * k + jnp.arange(k) < count).astype(jnp.float32)
+            per_row = jnp.mean(jnp.square(mean - yb), axis=-1)  # [M, chunk]
+            w = (i * chunk + jnp.arange(chunk) < count).astype(jnp.float32)
             return i + 1, total + per_row @ w
 
         init = (jnp.zeros_like(trips), jnp.zeros((self.config.num_members,), jnp.float32))

@@ -45,7 +45,7 @@ from mbpo_jax.sac import SAC, SACState
 from mbpo_jax.types import Transition
 
 # The name of the vmap axis over seeds around the model phase: the seeds' fits share their
-# minibatch loop's trip count over it (`DynamicsEnsemble.fit`'s `axis_name`).
+# minibatch and holdout loops' trip counts over it (`DynamicsEnsemble.fit`'s `axis_name`).
 SEED_AXIS = "seeds"
 
 Metrics = dict[str, jax.Array]
