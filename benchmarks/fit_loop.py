@@ -122,16 +122,9 @@ def time_fit(
     if trace_dir:
         # one more fit under the profiler (untimed: the profiler slows it), its device time
         # per minibatch step by kernel name
-        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-            jax.block_until_ready(fit(states, bufs, keys))
-        events = trace_summary.load_events(trace_dir)
-        kernels_traced = [
-            {**r, "count": r["count"] / steps, "total_us": r["total_us"] / steps}
-            for r in trace_summary.device_time_by_name(events)
-        ]
-        # which processes the trace names, so a trace whose devices are named otherwise
-        # still says what it holds
-        trace_processes = trace_summary.process_names(events)
+        kernels_traced, trace_processes = trace_summary.trace_per_step(
+            trace_dir, lambda: jax.block_until_ready(fit(states, bufs, keys)), steps
+        )
     return {
         "rows": rows,
         "capacity": max(rows, capacity),

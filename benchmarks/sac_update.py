@@ -319,15 +319,12 @@ def time_impl(name, cfg, obs, act, seeds, updates, repeats, trace_dir=None) -> d
         state = jax.block_until_ready(fn(state, batches, key))
         times.append(time.perf_counter() - t0)
     us = 1e6 * statistics.median(times) / updates
-    traced = None
+    traced = processes = None
     if trace_dir:
         # one more call under the profiler (untimed), its device time per update by kernel
-        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-            state = jax.block_until_ready(fn(state, batches, key))
-        traced = [
-            {**r, "count": r["count"] / updates, "total_us": r["total_us"] / updates}
-            for r in trace_summary.summarise(trace_dir)
-        ]
+        traced, processes = trace_summary.trace_per_step(
+            trace_dir, lambda: jax.block_until_ready(fn(state, batches, key)), updates
+        )
     return {
         "impl": name,
         "seeds": seeds,
@@ -337,6 +334,7 @@ def time_impl(name, cfg, obs, act, seeds, updates, repeats, trace_dir=None) -> d
         "compile_s": compile_s,
         "times_s": times,
         "traced_kernels_per_update": traced,
+        "trace_processes": processes,
     }
 
 
@@ -404,8 +402,6 @@ def main(argv=None):
             f"{r['impl']:18s} {r['seeds']:5d} {r['us_per_update']:10.1f} "
             f"{r['us_per_seed_update']:11.1f} {rel:>9s}"
         )
-    if a.out:
-        write_results(a.out, rows, a)
     return rows
 
 

@@ -22,6 +22,9 @@ import gzip
 import json
 import os
 from collections import defaultdict
+from collections.abc import Callable
+
+import jax
 
 
 def find_trace(directory: str) -> str:
@@ -99,6 +102,28 @@ def load_events(directory: str) -> list[dict]:
     except (OSError, json.JSONDecodeError) as e:
         raise ValueError(f"{path} is not a readable trace: {e}") from e
     return trace["traceEvents"] if isinstance(trace, dict) else trace
+
+
+def trace_per_step(directory: str, run: Callable[[], object], steps: int) -> tuple[list, list]:
+    """Runs `run()` under the profiler (trace under `directory`), its device time per step.
+
+    Args:
+        directory: where the trace goes (keep it out of what a GPU call brings back).
+        run: the call to trace; it should block until its work is done.
+        steps: how many loop steps the call runs, to divide the counts and times by.
+
+    Returns:
+        (`device_time_by_name` rows divided by `steps`, `process_names` of the trace), so a
+        trace whose devices are named otherwise still says what it holds.
+    """
+    with jax.profiler.trace(directory, create_perfetto_trace=True):
+        run()
+    events = load_events(directory)
+    rows = [
+        {**r, "count": r["count"] / steps, "total_us": r["total_us"] / steps}
+        for r in device_time_by_name(events)
+    ]
+    return rows, process_names(events)
 
 
 def format_rows(

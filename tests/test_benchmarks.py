@@ -317,6 +317,7 @@ def test_sac_update_times_rows_and_traces_each(tmp_path):
     assert rows[2]["us_per_seed_update"] == pytest.approx(rows[2]["us_per_update"] / 2)
     # a CPU trace has no device process, so no kernel rows; each row has its own trace
     assert all(r["traced_kernels_per_update"] == [] for r in rows)
+    assert all(any(n.startswith("/host:") for n in r["trace_processes"]) for r in rows)
     assert _load("trace_summary").find_trace(str(tmp_path / "tr" / "floor_s2"))
     assert json.loads(out.read_text())["rows"] == rows
 
