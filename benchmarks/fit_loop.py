@@ -55,6 +55,7 @@ import jax.numpy as jnp
 from mbpo_jax import replay
 from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
 from mbpo_jax.logger import write_results
+from mbpo_jax.precision import MATMUL_DTYPES
 from mbpo_jax.types import Transition
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -88,6 +89,7 @@ def time_fit(
     trace_dir: str | None = None,
     trips: str = "batched",
     holdout_chunk: int = EnsembleConfig.holdout_chunk,
+    matmul: str = "float32",
 ) -> dict:
     # patience above the epoch cap: every member trains exactly `epochs` epochs
     cfg = dataclasses.replace(
@@ -97,6 +99,7 @@ def time_fit(
         steps_per_trip=spt,
         flat_adam=adam == "flat",
         holdout_chunk=holdout_chunk,
+        matmul_dtype=matmul,
     )
     model = DynamicsEnsemble(cfg, OBS, ACT)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
@@ -132,6 +135,7 @@ def time_fit(
         "adam": adam,
         "trips": trips,
         "holdout_chunk": holdout_chunk,
+        "matmul": matmul,
         "seeds": seeds,
         "epochs": int(m["epochs"][0]),
         "minibatch_steps": steps,
@@ -181,6 +185,13 @@ def main(argv=None):
         default=[EnsembleConfig.holdout_chunk],
         help="holdout rows evaluated per trip after each epoch (0: all in one pass)",
     )
+    p.add_argument(
+        "--matmul",
+        nargs="+",
+        default=["float32"],
+        choices=list(MATMUL_DTYPES),
+        help="the members' matrix products (EnsembleConfig.matmul_dtype)",
+    )
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=None)
     p.add_argument(
@@ -199,22 +210,33 @@ def main(argv=None):
     )
     print(
         f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'adam':>5s} {'trips':>7s} {'chunk':>5s} "
+        f"{'matmul':>8s} "
         f"{'steps':>6s} {'fit s':>7s} "
         f"{'ms/step':>8s} {'kernels':>7s} {'copies':>6s}"
     )
     rows = []
     for n in a.rows:
         for seeds in a.seeds:
-            grid = itertools.product(a.steps_per_trip, a.adam, a.trips, a.holdout_chunk)
-            for spt, adam, trips, chunk in grid:
-                tag = f"r{n}_s{seeds}_t{spt}_{adam}_{trips}_h{chunk}"
+            grid = itertools.product(a.steps_per_trip, a.adam, a.trips, a.holdout_chunk, a.matmul)
+            for spt, adam, trips, chunk, matmul in grid:
+                tag = f"r{n}_s{seeds}_t{spt}_{adam}_{trips}_h{chunk}_{matmul}"
                 trace_dir = a.trace and os.path.join(a.trace, tag)
                 r = time_fit(
-                    n, spt, seeds, a.epochs, a.repeats, a.capacity, adam, trace_dir, trips, chunk
+                    n,
+                    spt,
+                    seeds,
+                    a.epochs,
+                    a.repeats,
+                    a.capacity,
+                    adam,
+                    trace_dir,
+                    trips,
+                    chunk,
+                    matmul,
                 )
                 rows.append(r)
                 print(
-                    f"{n:8d} {seeds:5d} {spt:10d} {adam:>5s} {trips:>7s} {chunk:5d} "
+                    f"{n:8d} {seeds:5d} {spt:10d} {adam:>5s} {trips:>7s} {chunk:5d} {matmul:>8s} "
                     f"{r['minibatch_steps']:6d} "
                     f"{r['fit_s']:7.3f} "
                     f"{r['ms_per_step']:8.3f} {r['trip_kernels']:7d} "

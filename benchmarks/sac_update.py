@@ -13,6 +13,8 @@ target, entropy-regularised target, learned temperature, Adam, Polyak):
 * `project_fused`: the same with `passes="fused"` (one policy pass, one 6-member critic pass).
 * `project_flat`, `project_fused_flat`: those two with Adam over one flat parameter vector
   (`optax.flatten`), to see whether one optimiser kernel instead of one per leaf pays.
+* `project_bf16`: `project` with `SACConfig.matmul_dtype="bfloat16"` (bfloat16 products with
+  float32 sums, `mbpo_jax.precision`).
 * `floor`: written here with plain jnp matmuls and optax, no abstraction and no fusion tricks:
   lists of (W, b) per network, two separate critics, one backward pass through the sum of the
   three losses, one Adam.
@@ -76,8 +78,11 @@ class _FlatAdamSAC(SAC):
         return optax.flatten(optax.adam(self.config.learning_rate))
 
 
-def project_impl(cfg: SACConfig, obs: int, act: int, passes: str = "grouped", flat=False):
-    sac = (_FlatAdamSAC if flat else SAC)(dataclasses.replace(cfg, passes=passes), obs, act)
+def project_impl(
+    cfg: SACConfig, obs: int, act: int, passes: str = "grouped", flat=False, matmul="float32"
+):
+    cfg = dataclasses.replace(cfg, passes=passes, matmul_dtype=matmul)
+    sac = (_FlatAdamSAC if flat else SAC)(cfg, obs, act)
     return sac.init, sac.update_many
 
 
@@ -209,6 +214,7 @@ IMPLS: dict[str, Callable] = {
     "project_fused": functools.partial(project_impl, passes="fused"),
     "project_flat": functools.partial(project_impl, flat=True),
     "project_fused_flat": functools.partial(project_impl, passes="fused", flat=True),
+    "project_bf16": functools.partial(project_impl, matmul="bfloat16"),
     "floor": floor_impl,
     "brax": brax_impl,
 }

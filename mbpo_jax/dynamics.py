@@ -52,6 +52,7 @@ from flax import struct
 
 from mbpo_jax import normalizer, shuffle
 from mbpo_jax.normalizer import NormalizerState
+from mbpo_jax.precision import check_matmul_dtype, dense_dot_general
 from mbpo_jax.replay import ReplayBuffer
 
 PRNGKey = jax.Array
@@ -136,6 +137,9 @@ class EnsembleConfig:
             seeds on the H100 when an epoch was 7 steps (`benchmarks/fit_loop.py --capacity`,
             benchmarks/RESULTS.md, session X). 0: the whole padded holdout in one pass
             (structure; the result is the same up to float rounding).
+        matmul_dtype: "float32", or "bfloat16" for the members' matrix products in bfloat16
+            with float32 sums, in training and in prediction (`mbpo_jax.precision`);
+            parameters, gradients and Adam stay float32.
     """
 
     num_members: int = 7
@@ -157,6 +161,7 @@ class EnsembleConfig:
     steps_per_trip: int = 1
     flat_adam: bool = True
     holdout_chunk: int = 1024
+    matmul_dtype: str = "float32"
 
     def validate(self) -> None:
         """Raises ValueError naming the first invalid field."""
@@ -180,6 +185,7 @@ class EnsembleConfig:
             raise ValueError(f"steps_per_trip must be >= 1, got {self.steps_per_trip}")
         if self.holdout_chunk < 0:
             raise ValueError(f"holdout_chunk must be >= 0, got {self.holdout_chunk}")
+        check_matmul_dtype(self.matmul_dtype)
         if self.max_epochs < 1:
             raise ValueError(f"max_epochs must be >= 1, got {self.max_epochs}")
         if self.max_holdout < 0:
@@ -245,16 +251,18 @@ class _MemberMLP(nn.Module):
     out_size: int
     activation: str
     probabilistic: bool
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array | None]:
         # Truncated normal with std 1 / (2 sqrt(fan_in)), MBPO's and MBRL-Lib's initialiser.
         init = nn.initializers.variance_scaling(0.25, "fan_in", "truncated_normal")
         act = ACTIVATIONS[self.activation]
+        dot = dense_dot_general(self.matmul_dtype)
         for i, width in enumerate(self.hidden_sizes):
-            x = act(nn.Dense(width, kernel_init=init, name=f"hidden_{i}")(x))
+            x = act(nn.Dense(width, kernel_init=init, dot_general=dot, name=f"hidden_{i}")(x))
         heads = 2 if self.probabilistic else 1
-        out = nn.Dense(heads * self.out_size, kernel_init=init, name="out")(x)
+        out = nn.Dense(heads * self.out_size, kernel_init=init, dot_general=dot, name="out")(x)
         if not self.probabilistic:
             return out, None
         mean, raw_logvar = jnp.split(out, 2, axis=-1)
@@ -345,6 +353,7 @@ class DynamicsEnsemble:
             out_size=self.target_size,
             activation=c.activation,
             probabilistic=c.probabilistic,
+            matmul_dtype=c.matmul_dtype,
         )
 
     @property

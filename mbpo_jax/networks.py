@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
+from mbpo_jax.precision import bf16_matmul, check_matmul_dtype, dense_dot_general
+
 Activation = Callable[[jax.Array], jax.Array]
 
 _LOG_2 = float(jnp.log(2.0))
@@ -31,18 +33,22 @@ class MLP(nn.Module):
         hidden_sizes: widths of the hidden layers.
         output_size: width of the output layer.
         activation: nonlinearity after each hidden layer.
+        matmul_dtype: "float32", or "bfloat16" for bfloat16 products with float32 sums
+            (`mbpo_jax.precision`); the parameters are float32 either way.
     """
 
     hidden_sizes: Sequence[int]
     output_size: int
     activation: Activation = nn.relu
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """[..., in] -> [..., output_size]."""
+        dot = dense_dot_general(self.matmul_dtype)
         for i, width in enumerate(self.hidden_sizes):
-            x = self.activation(nn.Dense(width, name=f"hidden_{i}")(x))
-        return nn.Dense(self.output_size, name="out")(x)
+            x = self.activation(nn.Dense(width, dot_general=dot, name=f"hidden_{i}")(x))
+        return nn.Dense(self.output_size, dot_general=dot, name="out")(x)
 
 
 class EnsembleDense(nn.Module):
@@ -51,11 +57,14 @@ class EnsembleDense(nn.Module):
     Attributes:
         features: output width.
         num_members: size of the leading member axis of the kernel [M, in, out] and bias [M, out].
+        shared_input: whether every member sees the same input (see `__call__`).
+        matmul_dtype: "float32" or "bfloat16" (`mbpo_jax.precision`).
     """
 
     features: int
     num_members: int
     shared_input: bool = False
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -71,7 +80,11 @@ class EnsembleDense(nn.Module):
             (self.num_members, x.shape[-1], self.features),
         )
         bias = self.param("bias", nn.initializers.zeros, (self.num_members, self.features))
-        y = jnp.einsum("...i,mio->m...o" if self.shared_input else "m...i,mio->m...o", x, kernel)
+        if check_matmul_dtype(self.matmul_dtype) == "bfloat16":
+            y = jax.vmap(bf16_matmul, in_axes=(None if self.shared_input else 0, 0))(x, kernel)
+        else:
+            spec = "...i,mio->m...o" if self.shared_input else "m...i,mio->m...o"
+            y = jnp.einsum(spec, x, kernel)
         return y + bias.reshape((self.num_members,) + (1,) * (y.ndim - 2) + (self.features,))
 
 
@@ -83,6 +96,8 @@ class EnsembleMLP(nn.Module):
         output_size: width of the output layer.
         num_members: number of members M.
         activation: nonlinearity after each hidden layer.
+        shared_input: whether the input is [..., in], the same for every member.
+        matmul_dtype: "float32" or "bfloat16" (`mbpo_jax.precision`).
     """
 
     hidden_sizes: Sequence[int]
@@ -90,17 +105,22 @@ class EnsembleMLP(nn.Module):
     num_members: int
     activation: Activation = nn.relu
     shared_input: bool = False
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """[M, ..., in] (or [..., in] with `shared_input`) -> [M, ..., output_size]."""
         for i, width in enumerate(self.hidden_sizes):
+            shared = self.shared_input and i == 0
             layer = EnsembleDense(
-                width, self.num_members, self.shared_input and i == 0, name=f"hidden_{i}"
+                width, self.num_members, shared, self.matmul_dtype, name=f"hidden_{i}"
             )
             x = self.activation(layer(x))
         shared_out = self.shared_input and not self.hidden_sizes
-        return EnsembleDense(self.output_size, self.num_members, shared_out, name="out")(x)
+        out = EnsembleDense(
+            self.output_size, self.num_members, shared_out, self.matmul_dtype, name="out"
+        )
+        return out(x)
 
 
 class TwinQ(nn.Module):
@@ -113,11 +133,13 @@ class TwinQ(nn.Module):
         hidden_sizes: widths of the hidden layers.
         num_members: number of critics (2).
         activation: nonlinearity after each hidden layer.
+        matmul_dtype: "float32" or "bfloat16" (`mbpo_jax.precision`).
     """
 
     hidden_sizes: Sequence[int]
     num_members: int = 2
     activation: Activation = nn.relu
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, per_member: bool = False) -> jax.Array:
@@ -133,7 +155,13 @@ class TwinQ(nn.Module):
         """
         x = jnp.concatenate([obs, action], axis=-1)
         mlp = EnsembleMLP(
-            self.hidden_sizes, 1, self.num_members, self.activation, not per_member, name="mlp"
+            self.hidden_sizes,
+            1,
+            self.num_members,
+            self.activation,
+            not per_member,
+            self.matmul_dtype,
+            name="mlp",
         )
         q = mlp(x)
         return q[..., 0]
@@ -151,6 +179,7 @@ class TanhGaussianPolicy(nn.Module):
         log_std_min: lower bound of the log-std.
         log_std_max: upper bound of the log-std.
         activation: nonlinearity after each hidden layer.
+        matmul_dtype: "float32" or "bfloat16" (`mbpo_jax.precision`).
     """
 
     hidden_sizes: Sequence[int]
@@ -158,11 +187,15 @@ class TanhGaussianPolicy(nn.Module):
     log_std_min: float = -5.0
     log_std_max: float = 2.0
     activation: Activation = nn.relu
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         """[..., O] -> (mean [..., A], log_std [..., A]) of the pre-tanh Gaussian."""
-        out = MLP(self.hidden_sizes, 2 * self.action_size, self.activation, name="mlp")(obs)
+        mlp = MLP(
+            self.hidden_sizes, 2 * self.action_size, self.activation, self.matmul_dtype, name="mlp"
+        )
+        out = mlp(obs)
         mean, z = jnp.split(out, 2, axis=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
             jnp.tanh(z) + 1.0

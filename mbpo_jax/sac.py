@@ -43,6 +43,7 @@ import optax
 from flax import struct
 
 from mbpo_jax.networks import TanhGaussianPolicy, TwinQ, tanh_gaussian_sample
+from mbpo_jax.precision import check_matmul_dtype
 from mbpo_jax.types import PRNGKey, Transition
 
 Params = Any
@@ -69,12 +70,16 @@ class SACConfig:
             computing a gradient it does not need: the fewest FLOPs, best on a CPU) or "fused"
             (one policy pass over [obs; next_obs] and one 6-member critic pass: half the
             kernels, for accelerators where an update of this size is launch-bound).
+        matmul_dtype: "float32", or "bfloat16" for the networks' matrix products in bfloat16
+            with float32 sums, forward and backward (`mbpo_jax.precision`); parameters,
+            gradients and Adam stay float32.
     """
 
     # structure
     hidden_sizes: tuple[int, ...] = (256, 256)
     batch_size: int = 256
     passes: str = "grouped"
+    matmul_dtype: str = "float32"
     # numbers
     learning_rate: float = 3e-4
     discount: float = 0.99
@@ -95,6 +100,7 @@ class SACConfig:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
         if self.passes not in PASSES:
             raise ValueError(f"passes must be one of {PASSES}, got {self.passes!r}")
+        check_matmul_dtype(self.matmul_dtype)
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
         if not 0 <= self.discount <= 1:
@@ -161,11 +167,17 @@ class SAC:
     @property
     def policy(self) -> TanhGaussianPolicy:
         c = self.config
-        return TanhGaussianPolicy(c.hidden_sizes, self.action_size, c.log_std_min, c.log_std_max)
+        return TanhGaussianPolicy(
+            c.hidden_sizes,
+            self.action_size,
+            c.log_std_min,
+            c.log_std_max,
+            matmul_dtype=c.matmul_dtype,
+        )
 
     def critic(self, num_members: int = 2) -> TwinQ:
         """The twin-critic module (members on a leading axis)."""
-        return TwinQ(self.config.hidden_sizes, num_members)
+        return TwinQ(self.config.hidden_sizes, num_members, matmul_dtype=self.config.matmul_dtype)
 
     @property
     def target_entropy(self) -> float:

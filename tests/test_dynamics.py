@@ -73,9 +73,12 @@ TINY_CFG = EnsembleConfig(
 )
 
 
-@pytest.fixture(scope="module")
-def fitted():
-    model = DynamicsEnsemble(MAIN_CFG, obs_size=2, action_size=1)
+@pytest.fixture(scope="module", params=["float32", "bfloat16"])
+def fitted(request):
+    """The main fit, with float32 products and with bfloat16 ones (`mbpo_jax.precision`):
+    both must recover the system's mean and noise level."""
+    cfg = dataclasses.replace(MAIN_CFG, matmul_dtype=request.param)
+    model = DynamicsEnsemble(cfg, obs_size=2, action_size=1)
     buf = _buffer(*_system_data(4000, seed=0), capacity=4096)
     state = _jit(model, "init")(jax.random.PRNGKey(0))
     state, metrics = jax.jit(model.fit)(state, buf, jax.random.key(1))
