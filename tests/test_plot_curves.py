@@ -240,6 +240,49 @@ def test_committed_cpu_line_search_checks_give_the_quoted_figures(physics, last,
 
 
 @pytest.mark.parametrize(
+    "run, seeds, matmul, last, means",
+    [
+        (
+            "cpu_session_y/ne25_seeds23_bfloat16",
+            [2, 3],
+            "bfloat16",
+            "212.8 +- 42.5",
+            (255.7, 269.6),
+        ),
+        ("cpu_session_x/ne25_seeds23_ls8", [2, 3], "float32", "305.9 +- 24.7", (217.0, 417.3)),
+        (
+            "cpu_session_y/ne25_seeds45_bfloat16",
+            [4, 5],
+            "bfloat16",
+            "305.0 +- 71.7",
+            (219.7, 281.8),
+        ),
+        ("cpu_session_y/ne25_seeds45_float32", [4, 5], "float32", "321.4 +- 139.8", (251.8, 446.4)),
+    ],
+)
+def test_committed_cpu_bfloat16_checks_give_the_quoted_figures(
+    run, seeds, matmul, last, means, capsys
+):
+    """RESULTS.md's bfloat16 row quotes these CPU runs (session Y): the return at 15k, and the
+    mean over both seeds of all 30 evaluations and of the last four."""
+    run, config = _committed_run(f"benchmarks/runs/{run}")
+    sets = ["num_envs=25", "total_steps=15000"]
+    sets += [f"sac.matmul_dtype={matmul}", f"ensemble.matmul_dtype={matmul}"]
+    quoted = override(preset("hopper-cpu-quick"), sets)
+    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    assert config["run"]["seeds"] == seeds
+    assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
+    assert f"| r | 15000 | {last} | 2 |" in capsys.readouterr().out
+    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+    means_of_seeds = [
+        float(np.mean(r["eval/return_mean"])) for r in records if "eval/return_mean" in r
+    ]
+    assert len(means_of_seeds) == 30
+    got = (round(float(np.mean(means_of_seeds)), 1), round(float(np.mean(means_of_seeds[-4:])), 1))
+    assert got == means
+
+
+@pytest.mark.parametrize(
     "envs, last, means",
     [
         (25, "| r | 15000 | 305.9 +- 24.7 | 2 |", (217.0, 417.3)),
