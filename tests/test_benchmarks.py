@@ -360,10 +360,10 @@ def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path)
     # --trace: one more fit under the profiler, its trace under DIR/<row>; a CPU trace has no
     # device process, so no kernel rows
     (traced,) = bench.main([*flat_args, "--adam", "flat", "--trace", str(tmp_path / "tr")])
-    assert traced["traced_kernels_per_step"] == []
+    assert traced["traced_kernels_per_step"] == [] and traced["matmul"] == "float32"
     assert any(name.startswith("/host:") for name in traced["trace_processes"])
     found = _load("trace_summary").find_trace(
-        str(tmp_path / "tr" / "r600_s1_t1_flat_batched_h1024")
+        str(tmp_path / "tr" / "r600_s1_t1_flat_batched_h1024_float32")
     )
     assert found.endswith("perfetto_trace.json.gz")
     # --trips shared: the seeds' minibatch loop counts its trips once over the seed axis; the
