@@ -258,13 +258,27 @@ def test_committed_cpu_line_search_checks_give_the_quoted_figures(physics, last,
             (219.7, 281.8),
         ),
         ("cpu_session_y/ne25_seeds45_float32", [4, 5], "float32", "321.4 +- 139.8", (251.8, 446.4)),
+        (
+            "cpu_session_y/ne25_seeds6789_bfloat16",
+            [6, 7, 8, 9],
+            "bfloat16",
+            "325.6 +- 77.5",
+            (289.0, 343.9),
+        ),
+        (
+            "cpu_session_y/ne25_seeds6789_float32",
+            [6, 7, 8, 9],
+            "float32",
+            "257.2 +- 47.7",
+            (268.5, 271.4),
+        ),
     ],
 )
 def test_committed_cpu_bfloat16_checks_give_the_quoted_figures(
     run, seeds, matmul, last, means, capsys
 ):
     """RESULTS.md's bfloat16 row quotes these CPU runs (session Y): the return at 15k, and the
-    mean over both seeds of all 30 evaluations and of the last four."""
+    mean over the seeds of all 30 evaluations and of the last four."""
     run, config = _committed_run(f"benchmarks/runs/{run}")
     sets = ["num_envs=25", "total_steps=15000"]
     sets += [f"sac.matmul_dtype={matmul}", f"ensemble.matmul_dtype={matmul}"]
@@ -272,7 +286,7 @@ def test_committed_cpu_bfloat16_checks_give_the_quoted_figures(
     assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
     assert config["run"]["seeds"] == seeds
     assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
-    assert f"| r | 15000 | {last} | 2 |" in capsys.readouterr().out
+    assert f"| r | 15000 | {last} | {len(seeds)} |" in capsys.readouterr().out
     records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
     means_of_seeds = [
         float(np.mean(r["eval/return_mean"])) for r in records if "eval/return_mean" in r
@@ -301,3 +315,26 @@ def test_committed_cpu_env_count_checks_give_the_quoted_figures(envs, last, mean
     evals = [np.mean(r["eval/return_mean"]) for r in records if "eval/return_mean" in r]
     assert len(evals) == 30
     assert (round(float(np.mean(evals)), 1), round(float(np.mean(evals[-4:])), 1)) == means
+
+
+def test_committed_cpu_bfloat16_checks_pooled_over_eight_seeds():
+    """RESULTS.md's bfloat16 row pools the three pairs (seeds 2-3, 4-5, 6-9): per-seed means."""
+    runs = {
+        "bfloat16": ["cpu_session_y/ne25_seeds23_bfloat16", "cpu_session_y/ne25_seeds45_bfloat16"],
+        "float32": ["cpu_session_x/ne25_seeds23_ls8", "cpu_session_y/ne25_seeds45_float32"],
+    }
+    pooled = {}
+    for matmul, paths in runs.items():
+        per_seed = []  # [seeds, 30 evaluations]
+        for path in [*paths, f"cpu_session_y/ne25_seeds6789_{matmul}"]:
+            run, _ = _committed_run(f"benchmarks/runs/{path}")
+            records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+            evals = np.array([r["eval/return_mean"] for r in records if "eval/return_mean" in r])
+            per_seed.extend(evals.T)
+        per_seed = np.array(per_seed)
+        assert per_seed.shape == (8, 30)
+        pooled[matmul] = tuple(
+            round(float(x), 1)
+            for x in (per_seed.mean(), per_seed[:, -4:].mean(), per_seed[:, -1].mean())
+        )
+    assert pooled == {"bfloat16": (263.3, 309.8, 292.3), "float32": (251.4, 351.6, 285.4)}
