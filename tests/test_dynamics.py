@@ -334,10 +334,11 @@ def test_holdout_mse_in_chunks_equals_one_pass_and_skips_chunks_past_the_count()
     # independent reference: each member's mean on the first `count` rows, numpy MSE
     means = np.asarray(jax.vmap(lambda p: model.net.apply(p, x))(params)[0])
     for count in (0, 1, 16, 17, 50, 64):
-        want = np.mean((means[:, :count] - np.asarray(y)[:count]) ** 2, axis=(1, 2))
+        sq = (means[:, :count] - np.asarray(y)[:count]) ** 2
+        want = sq.mean(axis=(1, 2)) if count else 0.0  # no valid rows: 0, not numpy's NaN
         for chunk in (0, 16, 32):
             got = jax.jit(model._holdout_mse, static_argnums=4)(params, x, y, count, chunk)
-            np.testing.assert_allclose(got, want if count else 0.0, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
     # rows past the last chunk that holds a counted row are not evaluated: NaN there is unseen
     poisoned = x.at[32:].set(jnp.nan)
     got = model._holdout_mse(params, poisoned, y, 20, 16)
