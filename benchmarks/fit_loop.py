@@ -228,11 +228,11 @@ def main(argv=None):
                     a.epochs,
                     a.repeats,
                     a.capacity,
-                    adam,
-                    trace_dir,
-                    trips,
-                    chunk,
-                    matmul,
+                    adam=adam,
+                    trace_dir=trace_dir,
+                    trips=trips,
+                    holdout_chunk=chunk,
+                    matmul=matmul,
                 )
                 rows.append(r)
                 print(

@@ -69,8 +69,7 @@ def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
     Raises:
         TypeError: operands that are not float32 or shapes that do not chain.
     """
-    xb, wb = _rounded(x, w)
-    return _product(xb, wb, ((x.ndim - 1,), (0,)))
+    return _fwd(x, w)[0]
 
 
 def _fwd(x, w):
