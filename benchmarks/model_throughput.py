@@ -2,7 +2,7 @@
 
 Model transitions: S start states rolled out H steps (default 100k x 15, MBPO's hopper rollouts
 at the end of the schedule) with `step(mode="random_elite")`, actions uniform in [-1, 1], one
-`lax.scan` over the horizon in one jit. Train steps: `sgd_step` of all M members on one
+`lax.scan` over the horizon in one jit. Train steps: `model_fit.sgd_step` of all M members on one
 minibatch each (the inner step of `fit`), `lax.scan` over K steps. Timings exclude compilation
 (one warm-up call), median of --repeats calls.
 
@@ -22,6 +22,7 @@ import numpy as np
 
 from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
 from mbpo_jax.logger import write_results
+from mbpo_jax.model_fit import sgd_step
 
 
 def _parse_ensemble(spec: str) -> tuple[int, int, int]:
@@ -91,7 +92,7 @@ def bench(
     def train(params, opt_state):
         def body(carry, xy):
             params, opt_state = carry
-            params, opt_state, loss = model.sgd_step(params, opt_state, active, *xy, weights)
+            params, opt_state, loss = sgd_step(model, params, opt_state, active, *xy, weights)
             return (params, opt_state), jnp.mean(loss)
 
         return jax.lax.scan(body, (params, opt_state), (x, y))
