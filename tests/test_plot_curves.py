@@ -272,12 +272,26 @@ def test_committed_cpu_line_search_checks_give_the_quoted_figures(physics, last,
             "257.2 +- 47.7",
             (268.5, 271.4),
         ),
+        (
+            "cpu_session_z/ne25_seeds10111213_bfloat16",
+            [10, 11, 12, 13],
+            "bfloat16",
+            "450.9 +- 320.4",
+            (265.9, 371.1),
+        ),
+        (
+            "cpu_session_z/ne25_seeds10111213_float32",
+            [10, 11, 12, 13],
+            "float32",
+            "661.0 +- 348.8",
+            (319.3, 488.6),
+        ),
     ],
 )
 def test_committed_cpu_bfloat16_checks_give_the_quoted_figures(
     run, seeds, matmul, last, means, capsys
 ):
-    """RESULTS.md's bfloat16 row quotes these CPU runs (session Y): the return at 15k, and the
+    """RESULTS.md's bfloat16 row quotes these CPU runs (sessions Y, Z): the return at 15k, and the
     mean over the seeds of all 30 evaluations and of the last four."""
     run, config = _committed_run(f"benchmarks/runs/{run}")
     sets = ["num_envs=25", "total_steps=15000"]
@@ -317,24 +331,50 @@ def test_committed_cpu_env_count_checks_give_the_quoted_figures(envs, last, mean
     assert (round(float(np.mean(evals)), 1), round(float(np.mean(evals[-4:])), 1)) == means
 
 
-def test_committed_cpu_bfloat16_checks_pooled_over_eight_seeds():
-    """RESULTS.md's bfloat16 row pools the three pairs (seeds 2-3, 4-5, 6-9): per-seed means."""
+def test_committed_cpu_bfloat16_checks_pooled_over_eight_and_twelve_seeds():
+    """RESULTS.md's bfloat16 row pools the pairs (seeds 2-3, 4-5, 6-9, then 10-13): per-seed
+    means of all 30 evaluations, of the last four, and at 15k, and over twelve seeds the
+    differences of those means with their standard errors."""
     runs = {
         "bfloat16": ["cpu_session_y/ne25_seeds23_bfloat16", "cpu_session_y/ne25_seeds45_bfloat16"],
         "float32": ["cpu_session_x/ne25_seeds23_ls8", "cpu_session_y/ne25_seeds45_float32"],
     }
-    pooled = {}
+    pooled, last = {}, {}
     for matmul, paths in runs.items():
         per_seed = []  # [seeds, 30 evaluations]
-        for path in [*paths, f"cpu_session_y/ne25_seeds6789_{matmul}"]:
+        for path in [
+            *paths,
+            f"cpu_session_y/ne25_seeds6789_{matmul}",
+            f"cpu_session_z/ne25_seeds10111213_{matmul}",
+        ]:
             run, _ = _committed_run(f"benchmarks/runs/{path}")
             records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
             evals = np.array([r["eval/return_mean"] for r in records if "eval/return_mean" in r])
             per_seed.extend(evals.T)
         per_seed = np.array(per_seed)
-        assert per_seed.shape == (8, 30)
-        pooled[matmul] = tuple(
-            round(float(x), 1)
-            for x in (per_seed.mean(), per_seed[:, -4:].mean(), per_seed[:, -1].mean())
+        assert per_seed.shape == (12, 30)
+        for n in (8, 12):
+            pooled[matmul, n] = tuple(
+                round(float(x), 1)
+                for x in (
+                    per_seed[:n].mean(),
+                    per_seed[:n, -4:].mean(),
+                    per_seed[:n, -1].mean(),
+                )
+            )
+        last[matmul] = [per_seed.mean(1), per_seed[:, -4:].mean(1), per_seed[:, -1]]
+    # twelve seeds: bfloat16 minus float32, and the standard error of that difference
+    diff = [
+        (
+            round(float(b.mean() - f.mean()), 1),
+            round(float(np.sqrt((b.var(ddof=1) + f.var(ddof=1)) / 12)), 1),
         )
-    assert pooled == {"bfloat16": (263.3, 309.8, 292.3), "float32": (251.4, 351.6, 285.4)}
+        for b, f in zip(last["bfloat16"], last["float32"], strict=True)
+    ]
+    assert diff == [(-9.9, 24.7), (-67.1, 61.0), (-65.5, 104.9)]
+    assert pooled == {
+        ("bfloat16", 8): (263.3, 309.8, 292.3),
+        ("float32", 8): (251.4, 351.6, 285.4),
+        ("bfloat16", 12): (264.2, 330.2, 345.2),
+        ("float32", 12): (274.1, 397.3, 410.6),
+    }
