@@ -331,6 +331,31 @@ def test_committed_cpu_env_count_checks_give_the_quoted_figures(envs, last, mean
     assert (round(float(np.mean(evals)), 1), round(float(np.mean(evals[-4:])), 1)) == means
 
 
+def _per_seed_evals(paths: list[str]) -> np.ndarray:
+    """Evaluation returns [seeds, evaluations] of committed runs, their seeds in order."""
+    per_seed = []
+    for path in paths:
+        run, _ = _committed_run(f"benchmarks/runs/{path}")
+        records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+        evals = np.array([r["eval/return_mean"] for r in records if "eval/return_mean" in r])
+        per_seed.extend(evals.T)
+    return np.array(per_seed)
+
+
+def _differences(a: np.ndarray, b: np.ndarray) -> list[tuple[float, float]]:
+    """Mean of a minus mean of b, and its standard error over the seeds (independent samples),
+    for the mean of all evaluations, of the last four and the last one."""
+    out = []
+    for x, y in (
+        (a.mean(1), b.mean(1)),
+        (a[:, -4:].mean(1), b[:, -4:].mean(1)),
+        (a[:, -1], b[:, -1]),
+    ):
+        se = np.sqrt(x.var(ddof=1) / len(x) + y.var(ddof=1) / len(y))
+        out.append((round(float(x.mean() - y.mean()), 1), round(float(se), 1)))
+    return out
+
+
 def test_committed_cpu_bfloat16_checks_pooled_over_eight_and_twelve_seeds():
     """RESULTS.md's bfloat16 row pools the pairs (seeds 2-3, 4-5, 6-9, then 10-13): per-seed
     means of all 30 evaluations, of the last four, and at 15k, and over twelve seeds the
@@ -341,17 +366,13 @@ def test_committed_cpu_bfloat16_checks_pooled_over_eight_and_twelve_seeds():
     }
     pooled, last = {}, {}
     for matmul, paths in runs.items():
-        per_seed = []  # [seeds, 30 evaluations]
-        for path in [
-            *paths,
-            f"cpu_session_y/ne25_seeds6789_{matmul}",
-            f"cpu_session_z/ne25_seeds10111213_{matmul}",
-        ]:
-            run, _ = _committed_run(f"benchmarks/runs/{path}")
-            records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
-            evals = np.array([r["eval/return_mean"] for r in records if "eval/return_mean" in r])
-            per_seed.extend(evals.T)
-        per_seed = np.array(per_seed)
+        per_seed = _per_seed_evals(
+            [
+                *paths,
+                f"cpu_session_y/ne25_seeds6789_{matmul}",
+                f"cpu_session_z/ne25_seeds10111213_{matmul}",
+            ]
+        )
         assert per_seed.shape == (12, 30)
         for n in (8, 12):
             pooled[matmul, n] = tuple(
@@ -362,19 +383,44 @@ def test_committed_cpu_bfloat16_checks_pooled_over_eight_and_twelve_seeds():
                     per_seed[:n, -1].mean(),
                 )
             )
-        last[matmul] = [per_seed.mean(1), per_seed[:, -4:].mean(1), per_seed[:, -1]]
+        last[matmul] = per_seed
     # twelve seeds: bfloat16 minus float32, and the standard error of that difference
-    diff = [
-        (
-            round(float(b.mean() - f.mean()), 1),
-            round(float(np.sqrt((b.var(ddof=1) + f.var(ddof=1)) / 12)), 1),
-        )
-        for b, f in zip(last["bfloat16"], last["float32"], strict=True)
+    assert _differences(last["bfloat16"], last["float32"]) == [
+        (-9.9, 24.7),
+        (-67.1, 61.0),
+        (-65.5, 104.9),
     ]
-    assert diff == [(-9.9, 24.7), (-67.1, 61.0), (-65.5, 104.9)]
     assert pooled == {
         ("bfloat16", 8): (263.3, 309.8, 292.3),
         ("float32", 8): (251.4, 351.6, 285.4),
         ("bfloat16", 12): (264.2, 330.2, 345.2),
         ("float32", 12): (274.1, 397.3, 410.6),
     }
+
+
+def test_committed_cpu_line_search_check_pooled_over_twelve_seeds(capsys):
+    """RESULTS.md's line-search row: seeds 4-13 with 4:1 in one run (session Z), pooled with
+    session X's seeds 2-3, against the same twelve seeds with 4:8 (the float32 runs above)."""
+    run, config = _committed_run("benchmarks/runs/cpu_session_z/ne25_seeds4to13_ls1")
+    sets = ["num_envs=25", "total_steps=15000", "physics=solver 4:1"]
+    quoted = override(preset("hopper-cpu-quick"), sets)
+    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    assert config["run"]["seeds"] == list(range(4, 14))
+    assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
+    assert "| r | 15000 | 284.4 +- 60.6 | 10 |" in capsys.readouterr().out
+    ls1 = _per_seed_evals(["cpu_session_x/ne25_seeds23_ls1", "cpu_session_z/ne25_seeds4to13_ls1"])
+    ls8 = _per_seed_evals(
+        [
+            "cpu_session_x/ne25_seeds23_ls8",
+            "cpu_session_y/ne25_seeds45_float32",
+            "cpu_session_y/ne25_seeds6789_float32",
+            "cpu_session_z/ne25_seeds10111213_float32",
+        ]
+    )
+    assert ls1.shape == ls8.shape == (12, 30)
+    means = [
+        tuple(round(float(x), 1) for x in (a.mean(), a[:, -4:].mean(), a[:, -1].mean()))
+        for a in (ls1, ls8)
+    ]
+    assert means == [(282.2, 396.7, 403.9), (274.1, 397.3, 410.6)]
+    assert _differences(ls1, ls8) == [(8.1, 31.2), (-0.6, 85.7), (-6.7, 117.2)]
