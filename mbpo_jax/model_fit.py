@@ -8,7 +8,7 @@ holdout MSE. Every loop is a `lax.while_loop` over trip counts that depend on th
 size, so the cost grows with the data and the program never changes.
 
 The model itself (network, loss, prediction) is `mbpo_jax/dynamics.py`; `DynamicsEnsemble.fit`
-and `DynamicsEnsemble.sgd_step` call the functions here.
+calls `fit` here, and the benchmarks call `sgd_step` (the fit's inner step) directly.
 """
 
 from __future__ import annotations
