@@ -342,6 +342,11 @@ def _per_seed_evals(paths: list[str]) -> np.ndarray:
     return np.array(per_seed)
 
 
+def _pooled_means(a: np.ndarray) -> tuple[float, float, float]:
+    """Means over seeds [S, 30] of all evaluations, of the last four and of the last one."""
+    return tuple(round(float(x), 1) for x in (a.mean(), a[:, -4:].mean(), a[:, -1].mean()))
+
+
 def _differences(a: np.ndarray, b: np.ndarray) -> list[tuple[float, float]]:
     """Mean of a minus mean of b, and its standard error over the seeds (independent samples),
     for the mean of all evaluations, of the last four and the last one."""
@@ -364,7 +369,7 @@ def test_committed_cpu_bfloat16_checks_pooled_over_eight_and_twelve_seeds():
         "bfloat16": ["cpu_session_y/ne25_seeds23_bfloat16", "cpu_session_y/ne25_seeds45_bfloat16"],
         "float32": ["cpu_session_x/ne25_seeds23_ls8", "cpu_session_y/ne25_seeds45_float32"],
     }
-    pooled, last = {}, {}
+    pooled, evals = {}, {}
     for matmul, paths in runs.items():
         per_seed = _per_seed_evals(
             [
@@ -375,17 +380,10 @@ def test_committed_cpu_bfloat16_checks_pooled_over_eight_and_twelve_seeds():
         )
         assert per_seed.shape == (12, 30)
         for n in (8, 12):
-            pooled[matmul, n] = tuple(
-                round(float(x), 1)
-                for x in (
-                    per_seed[:n].mean(),
-                    per_seed[:n, -4:].mean(),
-                    per_seed[:n, -1].mean(),
-                )
-            )
-        last[matmul] = per_seed
+            pooled[matmul, n] = _pooled_means(per_seed[:n])
+        evals[matmul] = per_seed
     # twelve seeds: bfloat16 minus float32, and the standard error of that difference
-    assert _differences(last["bfloat16"], last["float32"]) == [
+    assert _differences(evals["bfloat16"], evals["float32"]) == [
         (-9.9, 24.7),
         (-67.1, 61.0),
         (-65.5, 104.9),
@@ -418,9 +416,5 @@ def test_committed_cpu_line_search_check_pooled_over_twelve_seeds(capsys):
         ]
     )
     assert ls1.shape == ls8.shape == (12, 30)
-    means = [
-        tuple(round(float(x), 1) for x in (a.mean(), a[:, -4:].mean(), a[:, -1].mean()))
-        for a in (ls1, ls8)
-    ]
-    assert means == [(282.2, 396.7, 403.9), (274.1, 397.3, 410.6)]
+    assert [_pooled_means(a) for a in (ls1, ls8)] == [(282.2, 396.7, 403.9), (274.1, 397.3, 410.6)]
     assert _differences(ls1, ls8) == [(8.1, 31.2), (-0.6, 85.7), (-6.7, 117.2)]
