@@ -76,26 +76,30 @@ part=${1:?usage: gpu_run.sh PART... (sac plan profile memory xla) | train_bg SEC
 shift || true
 # The background Hopper run (train_bg/monitor): a process in its own session survives the end
 # of a call while the machine stays warm, so one run can span several calls.
-RUN=/tmp/hopper_run
+# RUN_DIR: where the run, its log and its exit status live (a test points it elsewhere);
+# TRAIN: the training command (a test gives one that echoes its arguments)
+RUN=${RUN_DIR:-/tmp}/hopper_run
+LOG=${RUN_DIR:-/tmp}/hopper_train.log
+TRAIN=${TRAIN:-python3 -m scripts.train}
 monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
   local until=$((SECONDS + $1)) last="" line
-  while [ $SECONDS -lt $until ] && [ ! -f /tmp/hopper_run.rc ]; do
-    sleep 15
-    line=$(grep -v warp /tmp/hopper_train.log | tail -n 1)
+  while [ $SECONDS -lt $until ] && [ ! -f "$RUN.rc" ]; do
+    sleep "${POLL_EVERY:-15}"
+    line=$(grep -v warp "$LOG" | tail -n 1)
     [ "$line" != "$last" ] && echo "$line" && last=$line
     # into $OUT at every poll: a call stopped by its time limit skips the EXIT trap
-    cp "$RUN"/metrics.jsonl /tmp/hopper_train.log "$OUT"/ 2>/dev/null
-    if grep -q "^mbpo-train: compiled" /tmp/hopper_train.log; then
+    cp "$RUN"/metrics.jsonl "$LOG" "$OUT"/ 2>/dev/null
+    if grep -q "^mbpo-train: compiled" "$LOG"; then
       pack_cache
       # UNTIL_CACHED=1: a call that only seeds the cache for a later session ends here, also when
       # nothing was packed (a seed that held every program, or a cache over the size limit)
       [ -n "${UNTIL_CACHED:-}" ] && echo "gpu_run.sh: compiled; UNTIL_CACHED stops here" && break
     fi
   done
-  cp "$RUN"/metrics.jsonl "$RUN"/config.json /tmp/hopper_train.log "$RES"/ 2>/dev/null
+  cp "$RUN"/metrics.jsonl "$RUN"/config.json "$LOG" "$RES"/ 2>/dev/null
   cp "$RUN"/metrics.jsonl "$OUT"/ 2>/dev/null
-  [ -f /tmp/hopper_run.rc ] && echo "run finished, rc $(cat /tmp/hopper_run.rc)"
-  grep -E "done in|Error|error" /tmp/hopper_train.log | tail -5
+  [ -f "$RUN.rc" ] && echo "run finished, rc $(cat "$RUN.rc")"
+  grep -E "done in|Error|error" "$LOG" | tail -5
   return 0  # no match above is no failure: `train_bg 0 ... && next part` must go on
 }
 run_part() {
@@ -182,15 +186,17 @@ case "$part" in
   train_bg)
     # usage: gpu_run.sh train_bg SECONDS mbpo-train-args...: start the run, follow it SECONDS
     secs=$1; shift
-    rm -rf "$RUN" /tmp/hopper_run.rc /tmp/hopper_train.log  # a stale log would fool the guard
-    setsid nohup bash -c "python3 -m scripts.train --no-progress --out $RUN $* \
-      > /tmp/hopper_train.log 2>&1; echo \$? > /tmp/hopper_run.rc" > /dev/null 2>&1 &
+    rm -rf "$RUN" "$RUN.rc" "$LOG"  # a stale log would fool the guard
+    # each argument re-quoted for the inner shell: `--set 'physics=solver 4:1'` stays one word
+    printf -v train_args ' %q' "$@"
+    setsid nohup bash -c "$TRAIN --no-progress --out $RUN$train_args \
+      > $LOG 2>&1; echo \$? > $RUN.rc" > /dev/null 2>&1 &
     # EXPECT_PHYSICS=fast: stop at once if the run's first line names other physics (a preset
     # once said "fast" in its docs and trained "faithful", which cost a whole call)
     if [ -n "${EXPECT_PHYSICS:-}" ]; then
-      for _ in $(seq 60); do grep -q "^mbpo-train: " /tmp/hopper_train.log 2>/dev/null && break; sleep 2; done
-      grep "^mbpo-train: " /tmp/hopper_train.log
-      if ! grep -q "($EXPECT_PHYSICS physics)" /tmp/hopper_train.log; then
+      for _ in $(seq 60); do grep -q "^mbpo-train: " "$LOG" 2>/dev/null && break; sleep 2; done
+      grep "^mbpo-train: " "$LOG"
+      if ! grep -q "($EXPECT_PHYSICS physics)" "$LOG"; then
         pkill -f "m scripts[.]train"; echo "gpu_run.sh: not $EXPECT_PHYSICS physics; stopped"; exit 3
       fi
     fi

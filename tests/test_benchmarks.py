@@ -9,6 +9,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import tarfile
 import time
 from pathlib import Path
@@ -524,6 +525,40 @@ def test_gpu_run_compile_cache_is_seeded_from_the_carry_and_packed_when_it_grows
         "jit__evaluate-new-cache",
     }
     assert sorted(p.name for p in out.iterdir()) == ["jax_cache.tgz", "results.tgz"]
+
+
+def test_gpu_run_train_bg_passes_an_argument_with_a_space_as_one_word(tmp_path):
+    # `--set 'physics=solver 4:1'` once went through `$*` into the background shell, where it
+    # split in two and the run would have died on its first line, after a machine's start.
+    echo = tmp_path / "echo_args.py"
+    echo.write_text(
+        "import json, sys\n"
+        "print('mbpo-train: hopper (solver 4:1 physics), args', json.dumps(sys.argv[1:]))\n"
+    )
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    env = {
+        "TRAIN": f"{sys.executable} {echo}",
+        "RUN_DIR": str(run_dir),
+        "POLL_EVERY": "0.2",
+        "EXPECT_PHYSICS": "solver 4:1",
+    }
+    env = {**os.environ, "SKIP_WHEELS": "1", "OUT": str(tmp_path / "out"), **env}
+    env["RES"] = str(tmp_path / "res")
+    args = ["--preset", "hopper-vec", "--set", "physics=solver 4:1", "--set", "a=it's"]
+    done = subprocess.run(
+        ["bash", str(ROOT / "benchmarks" / "gpu_run.sh"), "train_bg", "60", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "run finished, rc 0" in done.stdout
+    log = (tmp_path / "res" / "hopper_train.log").read_text()
+    passed = json.loads(log.split("args", 1)[1])
+    assert passed == ["--no-progress", "--out", str(run_dir / "hopper_run"), *args]
 
 
 PROFILES_V = ROOT / "benchmarks" / "runs" / "h100_profiles_session_v"
