@@ -21,6 +21,7 @@ import pytest
 from mbpo_jax.config import preset
 
 ROOT = Path(__file__).resolve().parents[1]
+GPU_RUN = ROOT / "benchmarks" / "gpu_run.sh"
 
 
 def _load(name):
@@ -449,19 +450,23 @@ def test_critic_layout_compares_the_same_critics_and_writes_rows(tmp_path):
     assert json.loads(out.read_text())["rows"] == rows
 
 
-def _gpu_run(tmp_path, command, **env):
-    """Starts `gpu_run.sh COMMAND` as its own process group, as a device call runs it."""
-    env = {
+def _gpu_env(tmp_path, **env) -> dict[str, str]:
+    """gpu_run.sh's environment for a CPU dry run: no wheels, $OUT and $RES under tmp_path."""
+    return {
         **os.environ,
         "SKIP_WHEELS": "1",
         "OUT": str(tmp_path / "out"),
         "RES": str(tmp_path / "res"),
         **env,
     }
+
+
+def _gpu_run(tmp_path, command, **env):
+    """Starts `gpu_run.sh COMMAND` as its own process group, as a device call runs it."""
     return subprocess.Popen(
-        ["bash", str(ROOT / "benchmarks" / "gpu_run.sh"), command],
+        ["bash", str(GPU_RUN), command],
         cwd=ROOT,
-        env=env,
+        env=_gpu_env(tmp_path, **env),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
@@ -537,17 +542,16 @@ def test_gpu_run_train_bg_passes_an_argument_with_a_space_as_one_word(tmp_path):
     )
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    env = {
-        "TRAIN": f"{sys.executable} {echo}",
-        "RUN_DIR": str(run_dir),
-        "POLL_EVERY": "0.2",
-        "EXPECT_PHYSICS": "solver 4:1",
-    }
-    env = {**os.environ, "SKIP_WHEELS": "1", "OUT": str(tmp_path / "out"), **env}
-    env["RES"] = str(tmp_path / "res")
+    env = _gpu_env(
+        tmp_path,
+        TRAIN=f"{sys.executable} {echo}",
+        RUN_DIR=str(run_dir),
+        POLL_EVERY="0.2",
+        EXPECT_PHYSICS="solver 4:1",
+    )
     args = ["--preset", "hopper-vec", "--set", "physics=solver 4:1", "--set", "a=it's"]
     done = subprocess.run(
-        ["bash", str(ROOT / "benchmarks" / "gpu_run.sh"), "train_bg", "60", *args],
+        ["bash", str(GPU_RUN), "train_bg", "60", *args],
         cwd=ROOT,
         env=env,
         capture_output=True,
