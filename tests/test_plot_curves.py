@@ -418,3 +418,28 @@ def test_committed_cpu_line_search_check_pooled_over_twelve_seeds(capsys):
     assert ls1.shape == ls8.shape == (12, 30)
     assert [_pooled_means(a) for a in (ls1, ls8)] == [(282.2, 396.7, 403.9), (274.1, 397.3, 410.6)]
     assert _differences(ls1, ls8) == [(8.1, 31.2), (-0.6, 85.7), (-6.7, 117.2)]
+
+
+def test_committed_cpu_env_count_check_pooled_over_ten_and_twelve_seeds(capsys):
+    """RESULTS.md's 50-env row: seeds 4-13 with 50 envs and 4:1 in one run (session AA) against
+    the same seeds with 25 envs and 4:1 (session Z), then with session W's seeds 2-3 (4:8)."""
+    run, config = _committed_run("benchmarks/runs/cpu_session_aa/ne50_seeds4to13_ls1")
+    sets = ["num_envs=50", "total_steps=15000", "physics=solver 4:1"]
+    quoted = override(preset("hopper-cpu-quick"), sets)
+    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    assert config["run"]["seeds"] == list(range(4, 14))
+    assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
+    assert "| r | 15000 | 452.5 +- 319.8 | 10 |" in capsys.readouterr().out
+    ne50 = _per_seed_evals(["cpu_session_w/ne50_seeds23", "cpu_session_aa/ne50_seeds4to13_ls1"])
+    ne25 = _per_seed_evals(["cpu_session_w/ne25_seeds23", "cpu_session_z/ne25_seeds4to13_ls1"])
+    assert ne50.shape == ne25.shape == (12, 30)
+    assert [_pooled_means(a[2:]) for a in (ne50, ne25)] == [
+        (317.0, 394.9, 452.5),
+        (279.4, 325.6, 284.4),
+    ]
+    assert _differences(ne50[2:], ne25[2:]) == [(37.6, 42.5), (69.3, 74.7), (168.1, 108.5)]
+    assert [_pooled_means(a) for a in (ne50, ne25)] == [
+        (326.6, 417.5, 488.2),
+        (269.0, 340.9, 288.0),
+    ]
+    assert _differences(ne50, ne25) == [(57.6, 37.3), (76.6, 71.9), (200.2, 103.2)]
