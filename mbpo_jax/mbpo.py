@@ -32,13 +32,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
-from brax.envs.wrappers.training import VmapWrapper
 from flax import struct
 
 import envs
 from mbpo_jax import replay
 from mbpo_jax.config import ROLLOUT_ELITES, MBPOConfig
 from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleState
+from mbpo_jax.evaluation import Episodes, run_episodes
 from mbpo_jax.replay import ReplayBuffer
 from mbpo_jax.rollout import branched_rollout, rollout_length
 from mbpo_jax.sac import SAC, SACState
@@ -101,7 +101,7 @@ class MBPO:
         algo = MBPO(preset("hopper").validate())
         state = algo.init(seeds=[0, 1, 2, 3])
         state, metrics = algo.train_epoch(state)      # one compiled call per epoch
-        returns = algo.evaluate(state, key)           # [S, eval_episodes]
+        returns = algo.evaluate(state, key).returns   # [S, eval_episodes]
     """
 
     config: MBPOConfig
@@ -476,8 +476,9 @@ class MBPO:
         return new_state, metrics
 
     # --- evaluation ----------------------------------------------------------------------
-    def evaluate(self, state: TrainState, key: jax.Array) -> jax.Array:
-        """Returns of `eval_episodes` parallel deterministic test episodes per seed, [S, N]."""
+    def evaluate(self, state: TrainState, key: jax.Array) -> Episodes:
+        """`eval_episodes` parallel deterministic test episodes per seed: [S, N] returns and
+        lengths (`evaluation.run_episodes`)."""
         params = state.seeds.sac.policy_params
         program = self._executables.get(_signature("evaluate", params, key), self._evaluate_jit)
         return program(params, key)
@@ -486,29 +487,16 @@ class MBPO:
     def _evaluate_jit(self):
         return jax.jit(self._evaluate)
 
-    def _evaluate(self, policy_params: Any, key: jax.Array) -> jax.Array:
+    def _evaluate(self, policy_params: Any, key: jax.Array) -> Episodes:
         cfg = self.config
-        env = VmapWrapper(self.env)
         num_seeds = jax.tree.leaves(policy_params)[0].shape[0]
         keys = jax.random.split(key, num_seeds * cfg.eval_episodes)
         keys = keys.reshape(num_seeds, cfg.eval_episodes, -1)
-        env_state = jax.vmap(env.reset)(keys)
-        act = jax.vmap(lambda p, o: self.sac.act(p, o, key, True))
-        step = jax.vmap(env.step)
 
-        def cond(carry):
-            t, _, alive, _ = carry
-            return (t < cfg.episode_length) & jnp.any(alive)
+        def policy(obs, k):  # obs [S, N, O], each seed's episodes with its own parameters
+            return jax.vmap(lambda p, o: self.sac.act(p, o, k, True))(policy_params, obs)
 
-        def body(carry):
-            t, st, alive, ret = carry
-            st = step(st, act(policy_params, st.obs))
-            ret = ret + jnp.where(alive, st.reward, 0.0)
-            return t + 1, st, alive & (st.done == 0), ret
-
-        alive = jnp.ones((num_seeds, cfg.eval_episodes), bool)
-        carry = (jnp.int32(0), env_state, alive, jnp.zeros_like(alive, jnp.float32))
-        return jax.lax.while_loop(cond, body, carry)[3]
+        return run_episodes(self.env, policy, keys, key, cfg.episode_length)
 
     # --- component timing (for the epoch's time split; host-side, between epochs) -------------
     def profile_components(self, state: TrainState, repeats: int = 3) -> dict[str, float]:

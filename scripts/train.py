@@ -206,9 +206,10 @@ def run(args) -> int:
             if (epoch + 1) % config.eval_every == 0 or epoch + 1 == num_epochs:
                 t_eval = time.perf_counter()
                 key = jax.random.fold_in(jax.random.PRNGKey(args.eval_seed), epoch + 1)
-                returns = np.asarray(algo.evaluate(state, key))
-                record["eval/return_mean"] = returns.mean(axis=1)
-                record["eval/return_std"] = returns.std(axis=1)
+                episodes = jax.device_get(algo.evaluate(state, key))
+                record["eval/return_mean"] = episodes.returns.mean(axis=1)
+                record["eval/return_std"] = episodes.returns.std(axis=1)
+                record["eval/length_mean"] = episodes.lengths.mean(axis=1)
                 record["time/eval"] = time.perf_counter() - t_eval
             if args.profile_every and (epoch + 1 - start_epoch) % args.profile_every == 0:
                 # one timed call per phase after its warm-up: the phases take seconds on the

@@ -131,7 +131,8 @@ def test_compile_ahead_runs_the_same_programs(run):
             np.testing.assert_array_equal(v, metrics[epoch][name], err_msg=name)
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(states[2]), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_array_equal(fresh.evaluate(state, key), algo.evaluate(states[2], key))
+    for a, b in zip(fresh.evaluate(state, key), algo.evaluate(states[2], key), strict=True):
+        np.testing.assert_array_equal(a, b)
     # the ahead-of-time executables ran, not jit's
     assert fresh._train_epoch_jit._cache_size() == 0 and fresh._evaluate_jit._cache_size() == 0
     # a state of other shapes (one seed) still runs, through jit
@@ -165,10 +166,13 @@ def test_compile_with_seeds_builds_init_too(run):
 def test_learns_point_mass_better_than_random(run):
     algo, states, _ = run
     key = jax.random.PRNGKey(7)
-    r0 = algo.evaluate(states[0], key)
-    r1 = algo.evaluate(states[-1], key)
-    assert r0.shape == (2, algo.config.eval_episodes)
-    np.testing.assert_array_equal(r1, algo.evaluate(states[-1], key))  # deterministic
+    r0 = algo.evaluate(states[0], key).returns
+    episodes = algo.evaluate(states[-1], key)
+    r1 = episodes.returns
+    assert r0.shape == episodes.lengths.shape == (2, algo.config.eval_episodes)
+    # the point mass never terminates: every test episode runs to the time limit
+    np.testing.assert_array_equal(episodes.lengths, algo.config.episode_length)
+    np.testing.assert_array_equal(r1, algo.evaluate(states[-1], key).returns)  # deterministic
     # the exact optimum and a uniform random policy on the same start states
     env = algo.env
     x = jax.random.uniform(jax.random.PRNGKey(0), (4096, 1), minval=-1, maxval=1)

@@ -8,7 +8,8 @@ import pytest
 
 import envs
 from envs.toy import PointMass
-from mbpo_jax.agents import SACAgent, SACAgentConfig, evaluate_policy
+from mbpo_jax.agents import SACAgent, SACAgentConfig
+from mbpo_jax.evaluation import run_episodes
 from mbpo_jax.sac import SACConfig
 
 TINY = SACAgentConfig(
@@ -99,9 +100,12 @@ def test_learns_point_mass_to_near_optimal():
     for _ in range(4):
         state, metrics = agent.train_epoch(state)
     learned = float(agent.evaluate(state, key)["return"])
-    optimal = float(
-        evaluate_policy(env, lambda obs, k: env.optimal_action(obs), key, 64, 20).mean()
+    # the optimum from the same start states as the agent's evaluation
+    k_reset, k_act = jax.random.split(key)
+    optimal = run_episodes(
+        env, lambda obs, k: env.optimal_action(obs), jax.random.split(k_reset, 64), k_act, 20
     )
+    optimal = float(optimal.returns.mean())
     assert all(np.isfinite(float(v)) for k, v in metrics.items() if k != "train_return")
     assert learned >= optimal - 0.1 * abs(optimal), (before, learned, optimal)
     assert learned <= optimal + 1e-4  # sanity: nothing beats the optimum

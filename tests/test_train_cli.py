@@ -36,6 +36,8 @@ def test_outputs(run_dir):
                 "rollout/length", "time/epoch", "buffer/env_size"):  # fmt: skip
         assert key in last, key
     assert len(last["eval/return_mean"]) == 1 and lines[0]["time/compile"] > 0
+    # the point mass never terminates: every test episode runs to the time limit
+    assert last["eval/length_mean"] == [cfg["episode_length"]]
     assert "time/compile" not in lines[1]  # compiled once, before the first epoch
 
 

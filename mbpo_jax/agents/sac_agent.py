@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -29,6 +28,7 @@ from flax import struct
 
 from envs import wrap_for_training
 from mbpo_jax import replay
+from mbpo_jax.evaluation import run_episodes
 from mbpo_jax.sac import SAC, SACConfig, SACState
 from mbpo_jax.types import PRNGKey, Transition
 
@@ -101,41 +101,6 @@ class SACAgentState:
     key: jax.Array
     env_steps: jax.Array
     epoch: jax.Array
-
-
-def evaluate_policy(
-    env: Env,
-    policy: Callable[[jax.Array, PRNGKey], jax.Array],
-    key: PRNGKey,
-    num_episodes: int,
-    episode_length: int,
-) -> jax.Array:
-    """Undiscounted returns of `num_episodes` parallel episodes, stopped at termination.
-
-    Args:
-        env: unbatched environment (`envs.make`).
-        policy: (obs [n, O], key) -> actions [n, A].
-        key: PRNG key (initial states and policy noise).
-        num_episodes: static number n of episodes.
-        episode_length: static time limit.
-
-    Returns:
-        [n] returns.
-    """
-    k_reset, k_act = jax.random.split(key)
-    state = jax.vmap(env.reset)(jax.random.split(k_reset, num_episodes))
-
-    def body(carry, k):
-        s, ret, alive = carry
-        s = jax.vmap(env.step)(s, policy(s.obs, k))
-        # `where`, not a product: a terminated MJX state may step into NaNs.
-        ret = ret + jnp.where(alive, s.reward, 0.0)
-        alive = alive & (s.done == 0)
-        return (s, ret, alive), None
-
-    init = (state, jnp.zeros(num_episodes), jnp.ones(num_episodes, bool))
-    (_, returns, _), _ = jax.lax.scan(body, init, jax.random.split(k_act, episode_length))
-    return returns
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,7 +256,8 @@ class SACAgent:
             num_episodes: static; defaults to config.eval_episodes.
 
         Returns:
-            {"return": mean, "return_std": std, "returns": [num_episodes]}.
+            {"return": mean, "return_std": std, "returns": [num_episodes], "length": mean
+            episode length} (`evaluation.run_episodes`).
         """
         n = self.config.eval_episodes if num_episodes is None else num_episodes
         params = state.sac.policy_params
@@ -299,5 +265,12 @@ class SACAgent:
         def policy(obs, k):
             return self.sac.act(params, obs, k, deterministic=True)
 
-        returns = evaluate_policy(self.env, policy, key, n, self.config.episode_length)
-        return {"return": jnp.mean(returns), "return_std": jnp.std(returns), "returns": returns}
+        k_reset, k_act = jax.random.split(key)
+        reset_keys = jax.random.split(k_reset, n)
+        ep = run_episodes(self.env, policy, reset_keys, k_act, self.config.episode_length)
+        return {
+            "return": jnp.mean(ep.returns),
+            "return_std": jnp.std(ep.returns),
+            "returns": ep.returns,
+            "length": jnp.mean(ep.lengths),
+        }
