@@ -396,16 +396,21 @@ def test_committed_cpu_bfloat16_checks_pooled_over_eight_and_twelve_seeds():
     }
 
 
-def test_committed_cpu_line_search_check_pooled_over_twelve_seeds(capsys):
-    """RESULTS.md's line-search row: seeds 4-13 with 4:1 in one run (session Z), pooled with
-    session X's seeds 2-3, against the same twelve seeds with 4:8 (the float32 runs above)."""
-    run, config = _committed_run("benchmarks/runs/cpu_session_z/ne25_seeds4to13_ls1")
-    sets = ["num_envs=25", "total_steps=15000", "physics=solver 4:1"]
+def _check_seeds4to13_run(path: str, envs: int, last: str, capsys) -> None:
+    """A committed CPU run of seeds 4-13 with line search 4:1: its config and last evaluation."""
+    run, config = _committed_run(f"benchmarks/runs/{path}")
+    sets = [f"num_envs={envs}", "total_steps=15000", "physics=solver 4:1"]
     quoted = override(preset("hopper-cpu-quick"), sets)
     assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
     assert config["run"]["seeds"] == list(range(4, 14))
     assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
-    assert "| r | 15000 | 284.4 +- 60.6 | 10 |" in capsys.readouterr().out
+    assert f"| r | 15000 | {last} | 10 |" in capsys.readouterr().out
+
+
+def test_committed_cpu_line_search_check_pooled_over_twelve_seeds(capsys):
+    """RESULTS.md's line-search row: seeds 4-13 with 4:1 in one run (session Z), pooled with
+    session X's seeds 2-3, against the same twelve seeds with 4:8 (the float32 runs above)."""
+    _check_seeds4to13_run("cpu_session_z/ne25_seeds4to13_ls1", 25, "284.4 +- 60.6", capsys)
     ls1 = _per_seed_evals(["cpu_session_x/ne25_seeds23_ls1", "cpu_session_z/ne25_seeds4to13_ls1"])
     ls8 = _per_seed_evals(
         [
@@ -423,13 +428,7 @@ def test_committed_cpu_line_search_check_pooled_over_twelve_seeds(capsys):
 def test_committed_cpu_env_count_check_pooled_over_ten_and_twelve_seeds(capsys):
     """RESULTS.md's 50-env row: seeds 4-13 with 50 envs and 4:1 in one run (session AA) against
     the same seeds with 25 envs and 4:1 (session Z), then with session W's seeds 2-3 (4:8)."""
-    run, config = _committed_run("benchmarks/runs/cpu_session_aa/ne50_seeds4to13_ls1")
-    sets = ["num_envs=50", "total_steps=15000", "physics=solver 4:1"]
-    quoted = override(preset("hopper-cpu-quick"), sets)
-    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
-    assert config["run"]["seeds"] == list(range(4, 14))
-    assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
-    assert "| r | 15000 | 452.5 +- 319.8 | 10 |" in capsys.readouterr().out
+    _check_seeds4to13_run("cpu_session_aa/ne50_seeds4to13_ls1", 50, "452.5 +- 319.8", capsys)
     ne50 = _per_seed_evals(["cpu_session_w/ne50_seeds23", "cpu_session_aa/ne50_seeds4to13_ls1"])
     ne25 = _per_seed_evals(["cpu_session_w/ne25_seeds23", "cpu_session_z/ne25_seeds4to13_ls1"])
     assert ne50.shape == ne25.shape == (12, 30)
