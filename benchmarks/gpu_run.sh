@@ -189,8 +189,9 @@ case "$part" in
     rm -rf "$RUN" "$RUN.rc" "$LOG"  # a stale log would fool the guard
     # each argument re-quoted for the inner shell: `--set 'physics=solver 4:1'` stays one word
     printf -v train_args ' %q' "$@"
-    setsid nohup bash -c "$TRAIN --no-progress --out $RUN$train_args \
-      > $LOG 2>&1; echo \$? > $RUN.rc" > /dev/null 2>&1 &
+    printf -v q_run %q "$RUN"; printf -v q_log %q "$LOG"
+    setsid nohup bash -c "$TRAIN --no-progress --out $q_run$train_args \
+      > $q_log 2>&1; echo \$? > $q_run.rc" > /dev/null 2>&1 &
     # EXPECT_PHYSICS=fast: stop at once if the run's first line names other physics (a preset
     # once said "fast" in its docs and trained "faithful", which cost a whole call)
     if [ -n "${EXPECT_PHYSICS:-}" ]; then

@@ -10,6 +10,7 @@ stays up, which the return alone does not separate from a fast one that falls.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -60,9 +61,7 @@ def run_episodes(
         Episodes with [*B] returns and lengths.
     """
     batch = _batch_shape(reset_keys)
-    n = 1
-    for d in batch:
-        n *= d
+    n = math.prod(batch)
     flat_keys = reset_keys.reshape((n, *reset_keys.shape[len(batch) :]))
     state = jax.vmap(env.reset)(flat_keys)
 

@@ -540,7 +540,7 @@ def test_gpu_run_train_bg_passes_an_argument_with_a_space_as_one_word(tmp_path):
         "import json, sys\n"
         "print('mbpo-train: hopper (solver 4:1 physics), args', json.dumps(sys.argv[1:]))\n"
     )
-    run_dir = tmp_path / "run"
+    run_dir = tmp_path / "run dir"  # a space in the path too
     run_dir.mkdir()
     env = _gpu_env(
         tmp_path,
