@@ -88,19 +88,41 @@ def summary(label: str, steps: np.ndarray, returns: np.ndarray) -> str:
     )
 
 
-def evaluations(label: str, steps: np.ndarray, returns: np.ndarray) -> list[str]:
-    """Markdown rows, one per evaluation: each seed's return, then the mean +- std over seeds.
+def evaluations(
+    label: str, steps: np.ndarray, returns: np.ndarray, lengths: np.ndarray | None = None
+) -> list[str]:
+    """Markdown rows, one per evaluation: each seed's return, the mean +- std over seeds, and
+    each seed's mean episode length.
 
     Args:
         label: the run's name in the table.
         steps: [T] env steps of the evaluations.
         returns: [T, S] each seed's mean evaluation return.
+        lengths: [T, S] each seed's mean episode length, NaN where a record has none (runs
+            before `eval/length_mean` was logged); None for none at all.
     """
+    if lengths is None:
+        lengths = np.full(returns.shape, np.nan)
     return [
         f"| {label} | {step} | {', '.join(f'{x:.1f}' for x in row)} "
-        f"| {row.mean():.1f} +- {row.std():.1f} |"
-        for step, row in zip(steps, returns, strict=True)
+        f"| {row.mean():.1f} +- {row.std():.1f} "
+        f"| {', '.join('-' if np.isnan(x) else f'{x:.0f}' for x in length)} |"
+        for step, row, length in zip(steps, returns, lengths, strict=True)
     ]
+
+
+def eval_lengths(records: list[dict], seeds: int) -> np.ndarray:
+    """Each evaluation's mean episode length per seed, [T, seeds], NaN where not recorded.
+
+    T counts the records with `eval/return_mean`, as `load_curve` does.
+    """
+    rows = []
+    for r in records:
+        if "eval/return_mean" not in r:
+            continue
+        length = r.get("eval/length_mean")
+        rows.append(np.full(seeds, np.nan) if length is None else np.atleast_1d(length))
+    return np.stack(rows).astype(float) if rows else np.zeros((0, seeds))
 
 
 def timing(label: str, records: list[dict]) -> str:
@@ -216,10 +238,14 @@ def main(argv: list[str] | None = None) -> int:
         print(summary(label, steps, returns))
     if args.evals:
         print()
-        print("| run | env steps | eval return per seed | mean +- std over seeds |")
-        print("|---|---|---|---|")
-        for label, (steps, returns) in zip(labels, curves, strict=True):
-            print("\n".join(evaluations(label, steps, returns)))
+        print(
+            "| run | env steps | eval return per seed | mean +- std over seeds "
+            "| episode length per seed |"
+        )
+        print("|---|---|---|---|---|")
+        for label, run, (steps, returns) in zip(labels, args.runs, curves, strict=True):
+            lengths = eval_lengths(read_records(run), returns.shape[1])
+            print("\n".join(evaluations(label, steps, returns, lengths)))
     tables = [
         (
             args.timing,

@@ -48,6 +48,21 @@ def test_evaluations_list_every_point_seed_by_seed(tmp_path, capsys):
     assert "1500" not in out
 
 
+def test_evaluations_show_each_seeds_episode_length_where_recorded(tmp_path, capsys):
+    _write(
+        tmp_path / "metrics.jsonl",
+        [
+            # an older record without lengths, then one with them
+            {"env_steps": 1000, "eval/return_mean": [1.0, 3.0]},
+            {"env_steps": 2000, "eval/return_mean": [6.0, 2.0], "eval/length_mean": [212.4, 1e3]},
+        ],
+    )
+    assert plot_curves.main([str(tmp_path), "--summary", "--evals", "--labels", "r"]) == 0
+    out = capsys.readouterr().out
+    assert "| r | 1000 | 1.0, 3.0 | 2.0 +- 1.0 | -, - |" in out
+    assert "| r | 2000 | 6.0, 2.0 | 4.0 +- 2.0 | 212, 1000 |" in out
+
+
 def test_plot_is_written(tmp_path):
     _write(tmp_path / "metrics.jsonl", [{"env_steps": s, "eval/return_mean": [s]} for s in (1, 2)])
     out = tmp_path / "c.png"
