@@ -89,7 +89,7 @@ def summary(label: str, steps: np.ndarray, returns: np.ndarray) -> str:
 
 
 def evaluations(
-    label: str, steps: np.ndarray, returns: np.ndarray, lengths: np.ndarray | None = None
+    label: str, steps: np.ndarray, returns: np.ndarray, lengths: np.ndarray
 ) -> list[str]:
     """Markdown rows, one per evaluation: each seed's return, the mean +- std over seeds, and
     each seed's mean episode length.
@@ -99,10 +99,8 @@ def evaluations(
         steps: [T] env steps of the evaluations.
         returns: [T, S] each seed's mean evaluation return.
         lengths: [T, S] each seed's mean episode length, NaN where a record has none (runs
-            before `eval/length_mean` was logged); None for none at all.
+            before `eval/length_mean` was logged; `eval_lengths`).
     """
-    if lengths is None:
-        lengths = np.full(returns.shape, np.nan)
     return [
         f"| {label} | {step} | {', '.join(f'{x:.1f}' for x in row)} "
         f"| {row.mean():.1f} +- {row.std():.1f} "
@@ -114,7 +112,8 @@ def evaluations(
 def eval_lengths(records: list[dict], seeds: int) -> np.ndarray:
     """Each evaluation's mean episode length per seed, [T, seeds], NaN where not recorded.
 
-    T counts the records with `eval/return_mean`, as `load_curve` does.
+    T counts the records with `eval/return_mean`, as `load_curve` does, which has already
+    refused a run without any.
     """
     rows = []
     for r in records:
@@ -122,7 +121,7 @@ def eval_lengths(records: list[dict], seeds: int) -> np.ndarray:
             continue
         length = r.get("eval/length_mean")
         rows.append(np.full(seeds, np.nan) if length is None else np.atleast_1d(length))
-    return np.stack(rows).astype(float) if rows else np.zeros((0, seeds))
+    return np.stack(rows).astype(float)
 
 
 def timing(label: str, records: list[dict]) -> str:
