@@ -296,6 +296,17 @@ def _hopper_vec25() -> MBPOConfig:
     return dataclasses.replace(_hopper(), num_envs=25)
 
 
+def _hopper_vec50() -> MBPOConfig:
+    # `hopper-vec` with 50 environments per seed (20 vectorised steps an epoch, 1,000 SAC
+    # updates after each, still G = 20 per transition) and the Newton solver's line search cut
+    # from 8 to 1 iteration ("solver 4:1": the same one-step error against Gymnasium as
+    # "faithful" on Hopper, benchmarks/solver_fidelity.py). One seed on an H100 (session AF):
+    # 527.5 s for 125k steps without its 113.8 s compile, against 579.8 s for `hopper-vec25`,
+    # and 3,532.0 eval return at 125k; the small CPU preset learns at least as well with 50
+    # envs and with 4:1, over ten to twelve seeds (benchmarks/RESULTS.md, issue 7).
+    return dataclasses.replace(_hopper(), num_envs=50, physics="solver 4:1")
+
+
 def _halfcheetah(env: str) -> MBPOConfig:
     # MBPO HalfCheetah: k = 1 throughout, G = 40, target entropy -3, 400 epochs; "fast"
     # physics as for Hopper.
@@ -356,6 +367,7 @@ PRESETS = {
     "hopper": _hopper,
     "hopper-vec": _hopper_vec,
     "hopper-vec25": _hopper_vec25,
+    "hopper-vec50": _hopper_vec50,
     "halfcheetah": lambda: _halfcheetah("halfcheetah"),
     "halfcheetah_flip": lambda: _halfcheetah("halfcheetah_flip"),
     "ohob_cube": lambda: dataclasses.replace(

@@ -784,6 +784,95 @@ def test_committed_h100_profiles_of_session_x_give_the_quoted_figures():
     ]
 
 
+PROFILES_AF = ROOT / "benchmarks" / "runs" / "h100_profiles_session_af"
+
+
+def test_committed_h100_profiles_of_session_af_give_the_quoted_figures():
+    """RESULTS.md (session AF) quotes these result files; recompute its figures from them."""
+    assert "H100" in (PROFILES_AF / "gpu.txt").read_text()
+    # the SAC update with float32 and bfloat16 products, 1 and 8 seeds
+    sac = _rows(PROFILES_AF / "sac_bf16.json")
+    assert [(r["impl"], r["seeds"], round(r["us_per_update"], 1)) for r in sac] == [
+        ("project", 1, 96.1),
+        ("project_bf16", 1, 94.3),
+        ("project", 8, 196.6),
+        ("project_bf16", 8, 175.4),
+    ]
+    us = [r["us_per_update"] for r in sac]
+    assert (round(us[2] / us[0], 2), round(us[3] / us[1], 2), round(us[3] / us[0], 2)) == (
+        2.05,
+        1.86,
+        1.83,
+    )
+
+    def fit(name):
+        return {
+            (r["seeds"], r["adam"], r["holdout_chunk"], r["matmul"]): (
+                round(r["ms_per_step"], 3),
+                r["trip_kernels"],
+                r["trip_kernels_by_op"].get("copy", 0),
+            )
+            for r in _rows(PROFILES_AF / f"{name}.json")
+        }
+
+    # the chunked holdout at 2,000 rows of the run's 125k capacity, flat Adam
+    chunk = fit("fit_chunk_bf16")
+    assert all(r["minibatch_steps"] == 35 for r in _rows(PROFILES_AF / "fit_chunk_bf16.json"))
+    assert chunk == {
+        (1, "flat", 1024, "float32"): (0.227, 53, 1),
+        (1, "flat", 1024, "bfloat16"): (0.205, 58, 6),
+        (1, "flat", 0, "float32"): (0.243, 53, 1),
+        (1, "flat", 0, "bfloat16"): (0.234, 58, 6),
+        (8, "flat", 1024, "float32"): (0.678, 44, 2),
+        (8, "flat", 1024, "bfloat16"): (0.570, 49, 2),
+        (8, "flat", 0, "float32"): (0.821, 44, 2),
+        (8, "flat", 0, "bfloat16"): (0.694, 49, 2),
+    }
+    # 20,000 rows: per-leaf and flat Adam under each product type
+    big = fit("fit_bf16_20k")
+    assert big == {
+        (8, "tree", 1024, "float32"): (0.444, 41, 0),
+        (8, "tree", 1024, "bfloat16"): (0.354, 46, 0),
+        (8, "flat", 1024, "float32"): (0.549, 44, 2),
+        (8, "flat", 1024, "bfloat16"): (0.456, 49, 2),
+        (1, "tree", 1024, "float32"): (0.193, 64, 12),
+        (1, "tree", 1024, "bfloat16"): (0.134, 51, 0),
+        (1, "flat", 1024, "float32"): (0.169, 53, 1),
+        (1, "flat", 1024, "bfloat16"): (0.157, 58, 6),
+    }
+    # the best 8-seed step over the best 1-seed step, in each product type
+    assert round(0.444 / 0.169, 2) == 2.63 and round(0.354 / 0.134, 2) == 2.64
+    # the 50-env epochs at 4 seeds (line search 4:1, per-leaf Adam), split beside session X's
+    # 1- and 8-seed files of the same settings
+    four = _rows(PROFILES_AF / "e50_ls1_s4.json")[0]
+    assert four["seeds"] == 4 and "physics=solver 4:1" in four["overrides"]
+    assert [round(e, 2) for e in four["epoch_s_all"]] == [3.81, 5.04, 6.02]
+    assert four["fit_steps"] == [1015.0, 3904.0, 5841.0]
+    assert (round(four["compile_s"], 1), round(four["peak_gib"], 2)) == (117.6, 3.77)
+    one = _rows(PROFILES_X / "e50_seeds1_ls1.json")[0]
+    ratios = [b / a for a, b in zip(one["epoch_s_all"], four["epoch_s_all"], strict=True)]
+    assert [round(r, 2) for r in ratios] == [1.33, 1.41, 1.82]
+    names = [PROFILES_X / "e50_seeds1_ls1.json", PROFILES_AF / "e50_ls1_s4.json"]
+    names += [PROFILES_X / "e50_seeds8_ls1_tree.json"]
+    split = _load("profile_epoch").combine([str(n) for n in names])
+    assert [round(r["fixed_s"], 2) for r in split["rows"]] == [2.69, 3.32, 5.10]
+    assert [round(v, 3) for v in split["ms_per_fit_step"].values()] == [0.202, 0.456, 0.622]
+    assert round(split["mean_abs_residual_s"], 3) == 0.127
+
+
+def test_committed_cpu_hopper_fidelity_rerun_gives_the_quoted_figures():
+    """RESULTS.md's fidelity rows quote this rerun (session AF) before `hopper-vec50` took 4:1."""
+    rows = _rows(ROOT / "benchmarks" / "runs" / "cpu_session_af" / "solver_fidelity_hopper.json")
+    assert [(r["env"], r["solver"]) for r in rows] == [
+        ("hopper", "faithful"),
+        ("hopper", "4:8"),
+        ("hopper", "4:1"),
+    ]
+    assert {f"{r['one_step_max_err']:.2e}" for r in rows} == {"6.15e-06"}
+    assert all(r["contact_states"] == 20 and r["traj_first_exceed_worst"] is None for r in rows)
+    assert all(r["traj_first_exceed_median"] is None for r in rows)
+
+
 def test_committed_cpu_flat_adam_probe_gives_the_quoted_figures():
     """RESULTS.md's flat Adam row quotes this CPU probe (session W): alternated, 5 repeats."""
     rows = _rows(ROOT / "benchmarks" / "runs" / "cpu_session_w" / "fit_adam.json")

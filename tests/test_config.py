@@ -31,6 +31,7 @@ def test_hopper_preset_is_mbpo_defaults():
         ("hopper", "fast"),
         ("hopper-vec", "fast"),
         ("hopper-vec25", "fast"),
+        ("hopper-vec50", "solver 4:1"),
         ("halfcheetah", "fast"),
         ("halfcheetah_flip", "fast"),
         ("ohob_cube", "faithful"),
@@ -38,15 +39,19 @@ def test_hopper_preset_is_mbpo_defaults():
     ],
 )
 def test_preset_physics(name, physics):
-    # The paper presets train on "fast" physics (same one-step fidelity, see test_envs); a
-    # preset silently left on "faithful" costs 3x the GPU epoch time.
+    # The paper presets train on "fast" physics, `hopper-vec50` on its cheaper line search (the
+    # same one-step fidelity, see test_env_parity); a preset silently left on "faithful" costs
+    # 3x the GPU epoch time.
     assert preset(name).physics == physics
 
 
-@pytest.mark.parametrize("name, num_envs", [("hopper-vec", 10), ("hopper-vec25", 25)])
-def test_hopper_vec_differs_from_hopper_only_in_num_envs(name, num_envs):
+@pytest.mark.parametrize(
+    "name, num_envs, physics",
+    [("hopper-vec", 10, "fast"), ("hopper-vec25", 25, "fast"), ("hopper-vec50", 50, "solver 4:1")],
+)
+def test_hopper_vec_differs_from_hopper_only_in_num_envs_and_solver(name, num_envs, physics):
     vec, one = preset(name).validate(), preset("hopper")
-    assert vec == dataclasses.replace(one, num_envs=num_envs)
+    assert vec == dataclasses.replace(one, num_envs=num_envs, physics=physics)
     # the same work per epoch: transitions, fits, and G updates per transition
     assert vec.steps_per_epoch == 1000 and vec.fits_per_epoch == 4
     assert vec.updates_per_step * (vec.steps_per_epoch // vec.num_envs) == 20 * 1000

@@ -5,7 +5,7 @@ Both sides start from the same (qpos, qvel) and take the same actions (`envs.par
 Tolerances. MJX runs in float32 (relative precision 1.2e-7) against MuJoCo's float64. The
 observations are O(1)-O(10) (velocities up to ~20 in contact) and the Newton solver stops on a
 float32 cost improvement, so one step carries errors of order 1e-6 to 1e-5, a relative 3e-6 of
-the largest entries in the worst case (largest seen on this CPU: 2.0e-6 Hopper, 6.1e-5
+the largest entries in the worst case (largest seen on this CPU: 6.2e-6 Hopper, 6.1e-5
 HalfCheetah, printed by the test). `ONE_STEP_ATOL = 2e-4` leaves a 3x margin over the worst
 case while still catching any modelling difference (a wrong frame skip, integrator, solver
 option or observation term moves the state by >= 1e-2: Euler instead of Hopper's RK4 by ~0.3,
@@ -43,14 +43,13 @@ def case(request):
 
 @pytest.mark.parametrize(
     "name,physics",
-    [("hopper", "fast"), ("halfcheetah", "fast"), ("halfcheetah", "solver 4:1")],
+    [("hopper", "fast"), ("halfcheetah", "fast"), ("hopper", "solver 4:1")],
 )
 def test_fast_physics_one_step_matches_gymnasium(name, physics):
-    # `physics="fast"` (the training presets' setting) and the cheaper line search that is its
-    # candidate replacement (RESULTS.md) must keep the one-step fidelity. The candidate runs
-    # here on HalfCheetah only: its Hopper compile cost 63 s of a cold CI run, and its Hopper
-    # fidelity is `benchmarks/solver_fidelity.py`'s (RESULTS.md), to be rerun before any preset
-    # adopts it.
+    # The presets' physics must keep the one-step fidelity: `physics="fast"` (most presets) and
+    # the line search cut to one iteration (`hopper-vec50`). HalfCheetah's 4:1, which no preset
+    # uses, is `benchmarks/solver_fidelity.py`'s (RESULTS.md), which keeps a cold CI run from
+    # compiling a sixth MJX step here.
     test_one_step_matches_gymnasium(GymnasiumPair(name, physics=physics))
 
 

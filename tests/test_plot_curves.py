@@ -174,11 +174,15 @@ def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
         plot_curves.fit_cost("run", records[:4], 256)
 
 
-# the overrides on `hopper-vec25`, the card, the log's last line, then the summary, timing
-# and fit-cost rows; U and V fitted with per-leaf Adam, the default until session W
-LEAFWISE = ["eval_every=25", "eval_episodes=10", "ensemble.flat_adam=false"]
+# the preset and its overrides, the card, the log's last line, then the summary, timing and
+# fit-cost rows; U and V fitted with per-leaf Adam, the default until session W. U ran
+# `--preset hopper-vec --set num_envs=25`, the same config as `hopper-vec25`; AF ran
+# `--preset hopper-vec --set num_envs=50 --set 'physics=solver 4:1'`, now `hopper-vec50`.
+EVALS = ["eval_every=25", "eval_episodes=10"]
+LEAFWISE = [*EVALS, "ensemble.flat_adam=false"]
 ONE_SEED_RUNS = {
     "benchmarks/runs/hopper_vec_1seed_25envs_125k_h200_session_u": (
+        "hopper-vec25",
         LEAFWISE,
         "H200",
         "mbpo-train: done in 718.3s",
@@ -187,6 +191,7 @@ ONE_SEED_RUNS = {
         "| r | 120 | 2.93 | 0.189 | -4.1 | 5.54 | 2.66 | 0.02 |",
     ),
     "benchmarks/runs/hopper_vec25_1seed_125k_h100_session_v": (
+        "hopper-vec25",
         LEAFWISE,
         "H100",
         "mbpo-train: done in 736.8s",
@@ -195,24 +200,33 @@ ONE_SEED_RUNS = {
         "| r | 120 | 2.99 | 0.211 | -6.8 | 5.87 | 2.94 | 0.02 |",
     ),
     "benchmarks/runs/hopper_vec25_1seed_125k_flat_adam_h100_session_w": (
-        ["eval_every=25", "eval_episodes=10"],
+        "hopper-vec25",
+        EVALS,
         "H100",
         "mbpo-train: done in 703.7s",
         "| r | 125000 | 3638.7 +- 0.0 | 1 | 3638.7 at 125000 |",
         "| r | 125 | 125000 | 123.9 | 534.5 | 43.0 | 701.4 | 3.17 (23.2) | 5.15 (8.0) |",
         "| r | 120 | 3.03 | 0.165 | -2.6 | 5.15 | 2.14 | 0.01 |",
     ),
+    "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af": (
+        "hopper-vec50",
+        EVALS,
+        "H100",
+        "mbpo-train: done in 641.3s",
+        "| r | 125000 | 3532.0 +- 0.0 | 1 | 3549.3 at 100000 |",
+        "| r | 125 | 125000 | 113.8 | 496.8 | 28.4 | 639.0 | 2.73 (18.8) | 4.90 (8.4) |",
+        "| r | 120 | 2.66 | 0.165 | -0.4 | 4.91 | 2.26 | 0.01 |",
+    ),
 }
 
 
 @pytest.mark.parametrize("path", sorted(ONE_SEED_RUNS))
 def test_committed_one_seed_runs_give_the_quoted_figures(path, capsys):
-    """README.md and RESULTS.md quote these runs (sessions U, V, W); recompute from records."""
-    overrides, card, done, *rows = ONE_SEED_RUNS[path]
+    """README.md and RESULTS.md quote these runs (sessions U, V, W, AF); recompute them."""
+    name, overrides, card, done, *rows = ONE_SEED_RUNS[path]
     run, config = _committed_run(path)
-    assert (config["total_steps"], config["num_envs"], config["run"]["seeds"]) == (125_000, 25, [0])
-    # U ran `--preset hopper-vec --set num_envs=25`, V and W `--preset hopper-vec25`
-    quoted = override(preset("hopper-vec25"), overrides)
+    assert (config["total_steps"], config["run"]["seeds"]) == (125_000, [0])
+    quoted = override(preset(name), overrides)
     assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
     with open(os.path.join(run, "gpu.txt")) as f:
         assert card in f.read()
@@ -457,3 +471,23 @@ def test_committed_cpu_env_count_check_pooled_over_ten_and_twelve_seeds(capsys):
         (269.0, 340.9, 288.0),
     ]
     assert _differences(ne50, ne25) == [(57.6, 37.3), (76.6, 71.9), (200.2, 103.2)]
+
+
+def test_committed_50_env_run_gives_the_quoted_epoch_times():
+    """RESULTS.md (session AF) quotes the 50-env run's learning-epoch times; recompute them."""
+    run, config = _committed_run(
+        "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af"
+    )
+    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+    first = config["init_exploration_steps"] // config["steps_per_epoch"]
+    epochs = [r["time/epoch"] for r in records][first:]
+    assert len(epochs) == 120 and round(epochs[0], 2) == 3.70
+    early = [round(e, 2) for e in epochs[1:15]]
+    assert min(early) == 2.91 and early.index(2.91) + first + 2 == 15
+    assert min(e for e in early if e != 2.91) == 3.01 and max(early) == 3.24
+    assert sum(e <= 3.0 for e in epochs) == 1
+    blocks = [round(float(np.mean(epochs[i : i + 25])), 2) for i in range(0, 120, 25)]
+    assert blocks == [3.21, 3.73, 4.23, 4.61, 5.07]
+    evals = [r for r in records if "eval/length_mean" in r]
+    assert [r["eval/length_mean"][0] for r in evals][2:] == [1000.0] * 3
+    assert round(evals[-1]["eval/return_std"][0], 1) == 3.4
