@@ -302,8 +302,8 @@ def _hopper_vec50() -> MBPOConfig:
     # from 8 to 1 iteration ("solver 4:1": the same one-step error against Gymnasium as
     # "faithful" on Hopper, benchmarks/solver_fidelity.py). One seed on an H100 (session AF):
     # 527.5 s for 125k steps without its 113.8 s compile, against 579.8 s for `hopper-vec25`,
-    # and 3,532.0 eval return at 125k; the small CPU preset learns at least as well with 50
-    # envs and with 4:1, over ten to twelve seeds (benchmarks/RESULTS.md, issue 7).
+    # and 3,532.0 eval return at 125k. On the small CPU preset 4:1 learns as 4:8 does over
+    # twelve seeds, and 50 envs at least as well as 25 over ten (benchmarks/RESULTS.md, issue 7).
     return dataclasses.replace(_hopper(), num_envs=50, physics="solver 4:1")
 
 

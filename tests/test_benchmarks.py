@@ -840,8 +840,14 @@ def test_committed_h100_profiles_of_session_af_give_the_quoted_figures():
         (1, "flat", 1024, "float32"): (0.169, 53, 1),
         (1, "flat", 1024, "bfloat16"): (0.157, 58, 6),
     }
-    # the best 8-seed step over the best 1-seed step, in each product type
-    assert round(0.444 / 0.169, 2) == 2.63 and round(0.354 / 0.134, 2) == 2.64
+    # the best 8-seed step over the best 1-seed step, in each product type: 2.6x in both
+    for matmul in ("float32", "bfloat16"):
+        best = {
+            s: min(r["ms_per_step"] for r in _rows(PROFILES_AF / "fit_bf16_20k.json")
+                   if r["seeds"] == s and r["matmul"] == matmul)
+            for s in (1, 8)
+        }  # fmt: skip
+        assert round(best[8] / best[1], 1) == 2.6
     # the 50-env epochs at 4 seeds (line search 4:1, per-leaf Adam), split beside session X's
     # 1- and 8-seed files of the same settings
     four = _rows(PROFILES_AF / "e50_ls1_s4.json")[0]
