@@ -198,8 +198,10 @@ def test_mjx_epoch_traces_with_stable_structure(name):
 
     cfg = dataclasses.replace(preset(name), rollout_batch_size=64).validate()
     algo = MBPO(cfg)
+    # Init traced, not compiled (an MJX reset's compile is most of a cold run of this test):
+    # the trace is where an env built inside the jitted init would capture its tracers.
     with jax.checking_leaks():  # the env must not be built inside the jitted init
-        state = algo.init(seeds=[0, 1])
+        state = jax.eval_shape(lambda: algo.init(seeds=[0, 1]))
     # A tracer left in the env by the jitted init also fails a later jitted call (~7 s to
     # compile; an eager MJX reset costs ~45 s of op-by-op dispatch on the CI CPU, and neither
     # `eval_shape` nor `lower` checks for leaked tracers).
