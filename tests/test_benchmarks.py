@@ -805,20 +805,20 @@ def test_committed_h100_profiles_of_session_af_give_the_quoted_figures():
         1.83,
     )
 
-    def fit(name):
+    def fit(rows):
         return {
             (r["seeds"], r["adam"], r["holdout_chunk"], r["matmul"]): (
                 round(r["ms_per_step"], 3),
                 r["trip_kernels"],
                 r["trip_kernels_by_op"].get("copy", 0),
             )
-            for r in _rows(PROFILES_AF / f"{name}.json")
+            for r in rows
         }
 
     # the chunked holdout at 2,000 rows of the run's 125k capacity, flat Adam
-    chunk = fit("fit_chunk_bf16")
-    assert all(r["minibatch_steps"] == 35 for r in _rows(PROFILES_AF / "fit_chunk_bf16.json"))
-    assert chunk == {
+    rows2k, rows20k = (_rows(PROFILES_AF / f"{n}.json") for n in ("fit_chunk_bf16", "fit_bf16_20k"))
+    assert all(r["minibatch_steps"] == 35 for r in rows2k)
+    assert fit(rows2k) == {
         (1, "flat", 1024, "float32"): (0.227, 53, 1),
         (1, "flat", 1024, "bfloat16"): (0.205, 58, 6),
         (1, "flat", 0, "float32"): (0.243, 53, 1),
@@ -829,8 +829,7 @@ def test_committed_h100_profiles_of_session_af_give_the_quoted_figures():
         (8, "flat", 0, "bfloat16"): (0.694, 49, 2),
     }
     # 20,000 rows: per-leaf and flat Adam under each product type
-    big = fit("fit_bf16_20k")
-    assert big == {
+    assert fit(rows20k) == {
         (8, "tree", 1024, "float32"): (0.444, 41, 0),
         (8, "tree", 1024, "bfloat16"): (0.354, 46, 0),
         (8, "flat", 1024, "float32"): (0.549, 44, 2),
@@ -843,10 +842,9 @@ def test_committed_h100_profiles_of_session_af_give_the_quoted_figures():
     # the best 8-seed step over the best 1-seed step, in each product type: 2.6x in both
     for matmul in ("float32", "bfloat16"):
         best = {
-            s: min(r["ms_per_step"] for r in _rows(PROFILES_AF / "fit_bf16_20k.json")
-                   if r["seeds"] == s and r["matmul"] == matmul)
+            s: min(r["ms_per_step"] for r in rows20k if r["seeds"] == s and r["matmul"] == matmul)
             for s in (1, 8)
-        }  # fmt: skip
+        }
         assert round(best[8] / best[1], 1) == 2.6
     # the 50-env epochs at 4 seeds (line search 4:1, per-leaf Adam), split beside session X's
     # 1- and 8-seed files of the same settings

@@ -479,12 +479,13 @@ def test_committed_50_env_run_gives_the_quoted_epoch_times():
         "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af"
     )
     records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
-    first = config["init_exploration_steps"] // config["steps_per_epoch"]
-    epochs = [r["time/epoch"] for r in records][first:]
-    assert len(epochs) == 120 and round(epochs[0], 2) == 3.70
-    early = [round(e, 2) for e in epochs[1:15]]
-    assert min(early) == 2.91 and early.index(2.91) + first + 2 == 15
-    assert min(e for e in early if e != 2.91) == 3.01 and max(early) == 3.24
+    exploring = config["init_exploration_steps"] // config["steps_per_epoch"]
+    learning = {r["epoch"]: r["time/epoch"] for r in records if r["epoch"] > exploring}
+    epochs = list(learning.values())
+    assert len(epochs) == 120 and round(learning[6], 2) == 3.70  # the first learning epoch
+    up_to_20 = {n: round(t, 2) for n, t in learning.items() if 7 <= n <= 20}
+    assert up_to_20[15] == 2.91 == min(up_to_20.values())
+    assert min(t for n, t in up_to_20.items() if n != 15) == 3.01 and max(up_to_20.values()) == 3.24
     assert sum(e <= 3.0 for e in epochs) == 1
     blocks = [round(float(np.mean(epochs[i : i + 25])), 2) for i in range(0, 120, 25)]
     assert blocks == [3.21, 3.73, 4.23, 4.61, 5.07]
