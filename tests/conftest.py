@@ -31,3 +31,22 @@ if os.environ.get("MBPO_TEST_JAX_CACHE", "1") != "0":
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))  # for child processes
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+# MBPO_TEST_COMPILE_LOG=FILE appends one line per XLA compile of 1 s or more: the test that ran
+# it, the program and the seconds (tab-separated), to find which programs a cold run pays for.
+if os.environ.get("MBPO_TEST_COMPILE_LOG"):
+    import logging
+    import re
+
+    class _CompileLog(logging.Handler):
+        _PATTERN = re.compile(r"Finished XLA compilation of (.+) in ([0-9.e+-]+) sec")
+
+        def emit(self, record: logging.LogRecord) -> None:
+            match = self._PATTERN.match(record.getMessage())
+            if match and float(match.group(2)) >= 1.0:
+                test = os.environ.get("PYTEST_CURRENT_TEST", "?").split(" ")[0]
+                with open(os.environ["MBPO_TEST_COMPILE_LOG"], "a") as f:
+                    f.write(f"{test}\t{match.group(1)}\t{float(match.group(2)):.1f}\n")
+
+    jax.config.update("jax_log_compiles", True)
+    logging.getLogger("jax._src.dispatch").addHandler(_CompileLog())

@@ -19,38 +19,77 @@ impact. The multi-step test holds `TRAJ_ATOL = 1e-3` on every observation entry 
 feet/shins hit the floor often, for ~3 steps on the worst of the trajectories (median ~20).
 The test prints the per-step largest and median error and the step at which each first
 exceeds the tolerance.
+
+Which physics modes step here. An MJX step is one compiled program per solver cap (MJX's caps
+are static), and a Hopper step costs about a minute to compile on the CI CPU, so the compiled
+tests run one mode per env: Hopper at `solver 4:1` (the lowest caps a preset uses,
+`hopper-vec50`) and HalfCheetah at `fast` (its presets'). The other modes differ from these only
+in the solver's caps, which `test_models_are_gymnasiums_but_for_the_solver_caps` checks without
+compiling: every field of every mode's MJX model, static or array, equals that of Gymnasium's
+own model but the two caps. The one-step and trajectory errors of every mode are
+`benchmarks/solver_fidelity.py`'s (faithful, 4:8 and 4:1 all 6.15e-6 one-step on Hopper,
+RESULTS.md); `MBPO_PARITY_ALL_MODES=1` also steps faithful and `fast` Hopper and faithful
+HalfCheetah here.
 """
 
 from __future__ import annotations
 
+import os
+
+import gymnasium as gym
+import jax
 import numpy as np
 import pytest
+from mujoco import mjx
 
-from envs.parity import GymnasiumPair
+import envs
+from envs.base import solver_caps
+from envs.parity import GYM_ID, GymnasiumPair
 
 ONE_STEP_ATOL = 2e-4
 TRAJ_ATOL = 1e-3
-HORIZON = {"hopper": 50, "halfcheetah": 3}
+HORIZON = {"hopper": 50, "halfcheetah": 3}  # the same for every mode (solver_fidelity.py)
 N_STATES = 24
 N_TRAJ = 12
 T_TRAJ = 60
 
 
-@pytest.fixture(scope="module", params=["hopper", "halfcheetah"])
+MODES = [("hopper", "solver 4:1"), ("halfcheetah", "fast")]
+if os.environ.get("MBPO_PARITY_ALL_MODES") == "1":
+    MODES += [("hopper", "faithful"), ("hopper", "fast"), ("halfcheetah", "faithful")]
+
+
+@pytest.fixture(scope="module", params=MODES, ids=[f"{n}-{p}" for n, p in MODES])
 def case(request):
-    return GymnasiumPair(request.param)
+    name, physics = request.param
+    return GymnasiumPair(name, physics=physics)
 
 
-@pytest.mark.parametrize(
-    "name,physics",
-    [("hopper", "fast"), ("halfcheetah", "fast"), ("hopper", "solver 4:1")],
-)
-def test_fast_physics_one_step_matches_gymnasium(name, physics):
-    # The presets' physics must keep the one-step fidelity: `physics="fast"` (most presets) and
-    # the line search cut to one iteration (`hopper-vec50`). HalfCheetah's 4:1, which no preset
-    # uses, is `benchmarks/solver_fidelity.py`'s (RESULTS.md), which keeps a cold CI run from
-    # compiling a sixth MJX step here.
-    test_one_step_matches_gymnasium(GymnasiumPair(name, physics=physics))
+@pytest.mark.parametrize("name", sorted(GYM_ID))
+@pytest.mark.parametrize("physics", ["faithful", "fast", "solver 4:1", "solver 2:3"])
+def test_models_are_gymnasiums_but_for_the_solver_caps(name, physics):
+    gym_env = gym.make(GYM_ID[name]).unwrapped
+    env = envs.make(name, physics=physics)
+    ours, theirs = env.mjx_model, mjx.put_model(gym_env.model)
+    caps = solver_caps(physics)
+    if caps is None:
+        assert (ours.opt.iterations, ours.opt.ls_iterations) == (100, 50)
+    else:
+        assert (ours.opt.iterations, ours.opt.ls_iterations) == caps
+    # the static fields (integrator, solver, caps, sizes) live in the tree structure, the
+    # numbers (timestep, tolerances, masses, geometry) in its leaves
+    theirs = theirs.replace(
+        opt=theirs.opt.replace(iterations=ours.opt.iterations, ls_iterations=ours.opt.ls_iterations)
+    )
+    assert jax.tree.structure(ours) == jax.tree.structure(theirs)
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(ours), jax.tree.leaves(theirs), strict=True
+    ):
+        np.testing.assert_array_equal(
+            np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path)
+        )
+    assert env.frame_skip == gym_env.frame_skip
+    assert env.dt == pytest.approx(gym_env.dt)
 
 
 def test_one_step_matches_gymnasium(case):
