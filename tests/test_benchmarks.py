@@ -87,12 +87,14 @@ def test_env_throughput_writes_rows_as_they_arrive_and_runs_large_cpu_batches_in
         return run_with_flag(args, batch_sizes)
 
     monkeypatch.setattr(bench, "_run_with_flag", child)
-    args = ["--envs", "ohob_cube", "--physics", "fast", "--batch-sizes", "1", "2"]
+    # the hand-off does not depend on the env: the point mass spares a cold CI run two MJX
+    # compiles (parent and child, about 50 s)
+    args = ["--envs", "point_mass", "--physics", "fast", "--batch-sizes", "1", "2"]
     rows = bench.main([*args, "--steps", "2", "--repeats", "1", "--out", str(out)])
     assert [r["batch"] for r in rows] == [1, 2]
     assert bench.CPU_LARGE_BATCH_FLAG not in rows[0]["xla_flags"]
     assert bench.CPU_LARGE_BATCH_FLAG in rows[1]["xla_flags"]
-    assert all(r["steps_per_s"] > 0 and r["env"] == "ohob_cube" for r in rows)
+    assert all(r["steps_per_s"] > 0 and r["env"] == "point_mass" for r in rows)
     assert json.loads(out.read_text())["rows"] == rows
 
 
@@ -353,7 +355,9 @@ def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path)
     assert rows[0]["trip_kernels"] == sum(rows[0]["trip_kernels_by_op"].values()) > 10
     assert rows[0]["trip_kernels_by_op"] == rows[1]["trip_kernels_by_op"]
     # Adam over one flat vector: the same steps, fewer loop-carried buffers to copy
+    # at the first call's capacity, so that its tree row is the first call's first (one compile)
     flat_args = ["--rows", "600", "--epochs", "1", "--repeats", "1", "--steps-per-trip", "1"]
+    flat_args += ["--capacity", "2000"]
     (tree, flat) = bench.main([*flat_args, "--adam", "tree", "flat"])
     assert (tree["adam"], flat["adam"]) == ("tree", "flat")
     assert flat["minibatch_steps"] == tree["minibatch_steps"]

@@ -199,13 +199,12 @@ def test_mjx_epoch_traces_with_stable_structure(name):
     cfg = dataclasses.replace(preset(name), rollout_batch_size=64).validate()
     algo = MBPO(cfg)
     # Init traced, not compiled (an MJX reset's compile is most of a cold run of this test):
-    # the trace is where an env built inside the jitted init would capture its tracers.
+    # the trace is where an env built inside the jitted init would capture its tracers, and
+    # `checking_leaks` fails on any tracer that outlives it (checked by hand: an init that
+    # stores its key on the env raises "Leaked trace BatchTrace"), so no later jitted reset
+    # (18 s to compile) is needed to expose one.
     with jax.checking_leaks():  # the env must not be built inside the jitted init
         state = jax.eval_shape(lambda: algo.init(seeds=[0, 1]))
-    # A tracer left in the env by the jitted init also fails a later jitted call (~7 s to
-    # compile; an eager MJX reset costs ~45 s of op-by-op dispatch on the CI CPU, and neither
-    # `eval_shape` nor `lower` checks for leaked tracers).
-    jax.jit(algo.env.reset)(jax.random.PRNGKey(0))
     new_state, metrics = jax.eval_shape(algo._train_epoch, state)
     assert jax.tree.structure(new_state) == jax.tree.structure(state)
     for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(state), strict=True):

@@ -115,11 +115,13 @@ def test_set_solver_names_its_loop():
 
 @pytest.fixture(scope="module")
 def cube_steps():
-    """10 env steps of 6 cube envs under random actions, per Newton loop (same keys)."""
+    """10 env steps of 6 cube envs under random actions, per Newton loop (same keys), from one
+    reset: the loops share the state's structure, and a second reset compile costs ~15 s."""
     out = {}
+    start = envs.make("ohob_cube", physics="fast")
+    state = jax.jit(jax.vmap(start.reset))(jax.random.split(jax.random.PRNGKey(3), 6))
     for loop in ("while", "fixed"):
         env = envs.make("ohob_cube", physics=f"fast {loop}")
-        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 6))
 
         def run(state, key, env=env):
             def body(s, k):
