@@ -27,15 +27,23 @@ class GymnasiumPair:
         name: "hopper" or "halfcheetah" (the environments with a Gymnasium counterpart).
         physics: the MJX env's physics mode, if `env` is not given.
         env: an already built MJX env of that name (e.g. one with `set_solver` applied).
+        step_compiler_options: XLA options for compiling the jitted step (`jax.jit`'s
+            `compiler_options`), e.g. the optimisation level of a test suite's many-step runs.
     """
 
-    def __init__(self, name: str, physics: str = "faithful", env: Any = None):
+    def __init__(
+        self,
+        name: str,
+        physics: str = "faithful",
+        env: Any = None,
+        step_compiler_options: dict[str, Any] | None = None,
+    ):
         if name not in GYM_ID:
             raise ValueError(f"no Gymnasium counterpart for {name!r}; valid: {sorted(GYM_ID)}")
         self.name = name
         self.env = env if env is not None else envs.make(name, physics=physics)
         self.reset_to = jax.jit(jax.vmap(self.env.reset_to))
-        self.step = jax.jit(jax.vmap(self.env.step))
+        self.step = jax.jit(jax.vmap(self.env.step), compiler_options=step_compiler_options)
         self.gym = gym.make(GYM_ID[name]).unwrapped
         self.gym.reset(seed=0)
 

@@ -9,22 +9,32 @@ jax/XLA version, so a hit is the same executable.
 
 from __future__ import annotations
 
+import functools
 import os
 import pathlib
 
 import jax
+import pytest
 
 _CACHE = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax-compilation"
 
-# LLVM at optimisation level 1 rather than XLA's default 3: on a cold cache (a CI clone) the
-# suite spent most of its time compiling, and level 1 cut it from 852 to 729 s on this 2-core
-# CPU with the run-time of the step-heavy tests unchanged (level 0 compiled faster still but ran
-# Hopper's 60-step parity rollout 40x slower). The cache key hashes XLA_FLAGS, so no entry
-# compiled at one level is loaded at another. A level given in XLA_FLAGS is kept.
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1"
-    ).strip()
+# LLVM at optimisation level 0 rather than XLA's default 3: on a cold cache (a CI clone) the
+# suite spends most of its time compiling, and level 0 compiles a point-mass MBPO epoch in 10.6
+# s against 17.4 s at level 1 and an MJX Hopper step in 46 s against 63 s on this 2-core CPU.
+# Unoptimised code runs MJX's many small loops slowly, though (60 parity steps of Hopper: about
+# 170 s against 10 s at level 1), so programs that run more than a few MJX steps are compiled
+# through the `jit_many_steps` fixture, at level 1. The cache key hashes XLA_FLAGS and the
+# compile options, so no entry compiled at one level is loaded at another. A level given in
+# XLA_FLAGS is kept (and `jit_many_steps` then keeps it too).
+_LEVEL_FLAG = "--xla_backend_optimization_level"
+# decided once, by the first process: xdist workers and child processes inherit the XLA_FLAGS
+# set here, and must not take this file's level for one the user gave
+os.environ.setdefault(
+    "MBPO_TEST_XLA_LEVEL_GIVEN", str(int(_LEVEL_FLAG in os.environ.get("XLA_FLAGS", "")))
+)
+_LEVEL_GIVEN = os.environ["MBPO_TEST_XLA_LEVEL_GIVEN"] == "1"
+if not _LEVEL_GIVEN and _LEVEL_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_LEVEL_FLAG}=0").strip()
 
 if os.environ.get("MBPO_TEST_JAX_CACHE", "1") != "0":
     _CACHE.mkdir(parents=True, exist_ok=True)
@@ -50,3 +60,16 @@ if os.environ.get("MBPO_TEST_COMPILE_LOG"):
 
     jax.config.update("jax_log_compiles", True)
     logging.getLogger("jax._src.dispatch").addHandler(_CompileLog())
+
+
+@pytest.fixture(scope="session")
+def jit_many_steps():
+    """`jax.jit` for a program that runs many MJX steps: compiled at LLVM level 1 (see above).
+
+    Returns:
+        a function like `jax.jit(fun)`; also `jit_many_steps.options`, its compile options.
+    """
+    options = {} if _LEVEL_GIVEN else {"xla_backend_optimization_level": 1}
+    jit = functools.partial(jax.jit, compiler_options=options or None)
+    jit.options = options
+    return jit

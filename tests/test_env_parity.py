@@ -60,9 +60,10 @@ if os.environ.get("MBPO_PARITY_ALL_MODES") == "1":
 
 
 @pytest.fixture(scope="module", params=MODES, ids=[f"{n}-{p}" for n, p in MODES])
-def case(request):
+def case(request, jit_many_steps):
     name, physics = request.param
-    return GymnasiumPair(name, physics=physics)
+    # the trajectory test runs the step 60 times: compiled for running (conftest.py)
+    return GymnasiumPair(name, physics=physics, step_compiler_options=jit_many_steps.options)
 
 
 @pytest.mark.parametrize("name", sorted(GYM_ID))

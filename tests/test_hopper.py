@@ -26,11 +26,12 @@ def env():
 
 
 @pytest.fixture(scope="module")
-def rollout(env):
-    """A T-step rollout of B training envs under random actions (one jit of lax.scan)."""
+def rollout(env, jit_many_steps):
+    """A T-step rollout of B training envs under random actions (one jit of lax.scan, compiled
+    for running: the tests run it twice)."""
     train_env = envs.wrap_for_training(env, episode_length=EPISODE)
 
-    @jax.jit
+    @jit_many_steps
     def run(key):
         k_reset, k_act = jax.random.split(key)
         state = train_env.reset(jax.random.split(k_reset, B))

@@ -26,7 +26,7 @@ def env() -> OHOBCube:
 
 
 @pytest.fixture(scope="module")
-def fns(env):
+def fns(env, jit_many_steps):
     def init(obs):
         # what env.state_from_obs builds, minus its mjx.forward (which would cost one more
         # compile): mjx.step recomputes every derived quantity from (qpos, qvel) anyway
@@ -36,7 +36,8 @@ def fns(env):
         metrics = {"distance": zero, "captured": zero}
         return State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics=metrics)
 
-    return jax.jit(jax.vmap(init)), jax.jit(jax.vmap(env.step))
+    # the step runs hundreds of times across the tests: compiled for running (conftest.py)
+    return jax.jit(jax.vmap(init)), jit_many_steps(jax.vmap(env.step))
 
 
 def placed(init, obs):

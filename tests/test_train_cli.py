@@ -69,13 +69,19 @@ def test_bad_input_is_one_clear_line(argv, message, tmp_path, capsys):
     assert message in err and "Traceback" not in err
 
 
-def test_missing_and_corrupt_checkpoints(run_dir, tmp_path, capsys):
+def test_missing_and_corrupt_checkpoints(tmp_path, capsys):
+    from mbpo_jax import checkpoint
+    from mbpo_jax.config import preset
+
     assert main(["--resume", str(tmp_path / "absent")]) == 2
     assert "config.json not found" in capsys.readouterr().err
-    # a run directory whose checkpoint files were damaged
+    # a run directory whose checkpoint files were damaged; its config.json is written as a run
+    # writes it, without the run (the module's run would compile again on a second xdist worker)
     broken = tmp_path / "broken"
     broken.mkdir()
-    (broken / "config.json").write_text(_text(run_dir, "config.json"))
+    checkpoint.write_config(
+        str(broken), {**preset("point_mass").validate().to_dict(), "run": {"seeds": [0]}}
+    )
     ckpt = broken / "checkpoints" / "1"
     ckpt.mkdir(parents=True)
     (ckpt / "_CHECKPOINT_METADATA").write_text("{not json")
