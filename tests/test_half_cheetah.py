@@ -30,11 +30,6 @@ def run_env():
 
 
 @pytest.fixture(scope="module")
-def step(flip):
-    return jax.jit(jax.vmap(flip.step))
-
-
-@pytest.fixture(scope="module")
 def rollout(flip):
     """T steps of B flip envs under random actions, one jit of lax.scan."""
     step = jax.vmap(flip.step)
@@ -81,14 +76,20 @@ def test_shapes_dtypes_and_determinism(rollout):
 
 
 def test_reset_distribution(run_env):
-    state = jax.jit(jax.vmap(run_env.reset))(jax.random.split(jax.random.PRNGKey(1), 512))
-    qpos, qvel = np.asarray(state.pipeline_state.qpos), np.asarray(state.pipeline_state.qvel)
+    # only what the test reads leaves the program, so XLA drops reset's forward pass (whose
+    # results nothing here reads): 4 s to compile instead of 15 on the CI CPU
+    @jax.jit
+    def reset(keys):
+        state = jax.vmap(run_env.reset)(keys)
+        return state.pipeline_state.qpos, state.pipeline_state.qvel, state.obs
+
+    qpos, qvel, obs = map(np.asarray, reset(jax.random.split(jax.random.PRNGKey(1), 512)))
     s = run_env.reset_noise_scale
     assert np.all(np.abs(qpos - run_env.mj_model.qpos0) <= s + 1e-6)
     assert np.abs(qpos).max() > 0.9 * s
     # qvel ~ 0.1 N(0, 1): sample std within ~10% of 0.1 on 512 x 9 draws
     assert abs(qvel.std() - s) < 0.01 and abs(qvel.mean()) < 0.01
-    np.testing.assert_allclose(np.asarray(state.obs), np.concatenate([qpos[:, 1:], qvel], 1))
+    np.testing.assert_allclose(obs, np.concatenate([qpos[:, 1:], qvel], 1))
 
 
 def test_reward_fns_on_real_transitions(rollout, run_env, flip):
@@ -128,14 +129,17 @@ def test_flip_sign_from_model(flip):
     assert z_nose_up > d.geom_xpos[head, 2] + 0.1
 
 
-def test_backward_spin_scores_positive(flip, step):
+def test_backward_spin_scores_positive(flip):
     """A root spinning backwards (nose up, CCW from the camera) is rewarded, forwards penalised."""
     n = 4
     qpos = jnp.tile(jnp.asarray(flip.mj_model.qpos0, jnp.float32), (n, 1)).at[:, 1].set(1.0)
     spin = jnp.array([-5.0, -2.0, 2.0, 5.0])  # rooty velocity; airborne so the spin persists
     qvel = jnp.zeros((n, 9)).at[:, 2].set(spin)
-    state = jax.jit(jax.vmap(flip.reset_to))(qpos, qvel)  # eager MJX forward: ~40 s on CPU
-    nxt = step(state, jnp.zeros((n, 6)))
+    # one program (an eager MJX forward costs ~40 s on CPU; reset_to and step jitted apart
+    # compile in 24 s, together in 18)
+    nxt = jax.jit(
+        lambda q, v: jax.vmap(flip.step)(jax.vmap(flip.reset_to)(q, v), jnp.zeros((n, 6)))
+    )(qpos, qvel)
     reward = np.asarray(nxt.reward)
     print(f"\n[halfcheetah_flip] rooty velocity {np.asarray(spin)} -> reward {reward}")
     assert (reward[:2] > 1.0).all() and (reward[2:] < -1.0).all()
