@@ -19,13 +19,13 @@ import pytest
 _CACHE = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax-compilation"
 
 # LLVM at optimisation level 0 rather than XLA's default 3: on a cold cache (a CI clone) the
-# suite spends most of its time compiling, and level 0 compiles a point-mass MBPO epoch in 10.6
-# s against 17.4 s at level 1 and an MJX Hopper step in 46 s against 63 s on this 2-core CPU.
-# Unoptimised code runs MJX's many small loops slowly, though (60 parity steps of Hopper: about
-# 170 s against 10 s at level 1), so programs that run more than a few MJX steps are compiled
-# through the `jit_many_steps` fixture, at level 1. The cache key hashes XLA_FLAGS and the
-# compile options, so no entry compiled at one level is loaded at another. A level given in
-# XLA_FLAGS is kept (and `jit_many_steps` then keeps it too).
+# suite spends most of its time compiling, and level 0 compiles a point-mass MBPO epoch in 9.8
+# s against 14.8 s at level 1 and an MJX Hopper step in 35.2 s against 42.3 s on this 2-core
+# CPU. Unoptimised code runs MJX's many small loops slowly, though (five Hopper steps at batch
+# 24: 12.02 s against 0.06 s; benchmarks/xla_level.py), so programs that run more than a few
+# MJX steps are compiled through the `jit_many_steps` fixture, at level 1. The cache key hashes
+# XLA_FLAGS and the compile options, so no entry compiled at one level is loaded at another. A
+# level given in XLA_FLAGS is kept (and `jit_many_steps` then keeps it too).
 _LEVEL_FLAG = "--xla_backend_optimization_level"
 # decided once, by the first process: xdist workers and child processes inherit the XLA_FLAGS
 # set here, and must not take this file's level for one the user gave

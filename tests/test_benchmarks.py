@@ -897,3 +897,37 @@ def test_committed_cpu_init_compile_logs_give_the_quoted_figures():
     assert "; init 17.5s" in before and "compiled the epoch and the evaluation in 147.2s" in before
     assert "in 148.0s (with init); init 0.1s" in after
     assert "done in 171.5s" in before and "done in 154.4s" in after
+
+
+def test_xla_level_rejects_unknown_levels_and_writes_each_row(tmp_path, monkeypatch):
+    bench = _load("xla_level")
+    with pytest.raises(SystemExit, match="unknown level 'fast'"):
+        bench.main(["--levels", "0", "fast"])
+    seen = []
+    monkeypatch.setattr(bench, "epoch_compile_s", lambda level: seen.append(level) or 2.0)
+    monkeypatch.setattr(bench, "hopper_step_s", lambda level, steps: (3.0, 0.1 * steps))
+    out = tmp_path / "level.json"
+    rows = bench.main(["--levels", "flags", "1", "--steps", "4", "--out", str(out)])
+    assert seen == ["flags", "1"] and bench._options("flags") is None
+    assert bench._options("1") == {"xla_backend_optimization_level": 1}
+    assert json.loads(out.read_text())["rows"] == rows
+    assert rows[1] == {
+        "level": "1",
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "epoch_compile_s": 2.0,
+        "hopper_first_step_s": 3.0,
+        "hopper_steps": 4,
+        "hopper_s": pytest.approx(0.4),
+    }
+
+
+def test_committed_cpu_xla_levels_give_the_quoted_figures():
+    # tests/conftest.py, DEVELOPING.md and RESULTS.md quote these (session AG, this CPU)
+    flags0, one = _rows(ROOT / "benchmarks" / "runs" / "cpu_session_ag" / "xla_level_flags0.json")
+    assert "--xla_backend_optimization_level=0" in flags0["xla_flags"]
+    assert (flags0["level"], one["level"]) == ("flags", "1")
+    assert round(flags0["epoch_compile_s"], 1) == 9.8 and round(one["epoch_compile_s"], 1) == 14.8
+    assert round(flags0["hopper_first_step_s"], 1) == 35.2
+    assert round(one["hopper_first_step_s"], 1) == 42.3
+    assert one["hopper_steps"] == flags0["hopper_steps"] == 5
+    assert round(flags0["hopper_s"], 2) == 12.02 and round(one["hopper_s"], 2) == 0.06
