@@ -72,11 +72,9 @@ def test_models_are_gymnasiums_but_for_the_solver_caps(name, physics):
     gym_env = gym.make(GYM_ID[name]).unwrapped
     env = envs.make(name, physics=physics)
     ours, theirs = env.mjx_model, mjx.put_model(gym_env.model)
-    caps = solver_caps(physics)
-    if caps is None:
-        assert (ours.opt.iterations, ours.opt.ls_iterations) == (100, 50)
-    else:
-        assert (ours.opt.iterations, ours.opt.ls_iterations) == caps
+    # faithful keeps Gymnasium's own caps (100:50)
+    caps = solver_caps(physics) or (theirs.opt.iterations, theirs.opt.ls_iterations)
+    assert (ours.opt.iterations, ours.opt.ls_iterations) == caps
     # the static fields (integrator, solver, caps, sizes) live in the tree structure, the
     # numbers (timestep, tolerances, masses, geometry) in its leaves
     theirs = theirs.replace(
