@@ -85,15 +85,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
             first, more = hopper_step_s(level, args.steps)
             row |= {"hopper_first_step_s": first, "hopper_steps": args.steps, "hopper_s": more}
         rows.append(row)
-        print(
-            f"level {level:>5s}: epoch compile {row['epoch_compile_s']:6.1f} s"
-            + (
-                ""
-                if args.skip_hopper
-                else f", Hopper compile+1 {first:6.1f} s, {args.steps} steps {more:7.2f} s"
-            ),
-            flush=True,
-        )
+        line = f"level {level:>5s}: epoch compile {row['epoch_compile_s']:6.1f} s"
+        if not args.skip_hopper:
+            line += f", Hopper compile+1 {first:6.1f} s, {args.steps} steps {more:7.2f} s"
+        print(line, flush=True)
         if args.out:
             write_results(args.out, rows, args)
     return rows

@@ -104,6 +104,13 @@ def _resolve_config(args):
     return config.validate(), saved, seeds, out
 
 
+def write_run_config(out: str, config, seeds: list[int]) -> None:
+    """Write `out/config.json` as `--resume` reads it: the config and the run's seeds."""
+    from mbpo_jax import checkpoint
+
+    checkpoint.write_config(out, {**config.to_dict(), "run": {"seeds": seeds}})
+
+
 def _warn_cpu_large_batch(config, num_seeds: int) -> None:
     # the jaxlib 0.10.x CPU hang (envs.CPU_LARGE_BATCH); the flag that avoids it slows small
     # batches, so it is the user's choice, said here
@@ -157,9 +164,7 @@ def run(args) -> int:
         grown = jax.vmap(lambda b: replay.grow(b, capacity))(state.seeds.env_buffer)
         state = commit(state.replace(seeds=state.seeds.replace(env_buffer=grown)))
         if config != saved:
-            record = config.to_dict()
-            record["run"] = {"seeds": seeds}
-            checkpoint.write_config(out, record)
+            write_run_config(out, config, seeds)
         jax.block_until_ready(state)
         init_s = time.perf_counter() - t0
         # the epoch and evaluation programs compile side by side before the first epoch, so
@@ -176,9 +181,7 @@ def run(args) -> int:
         t_init = time.perf_counter()
         state = jax.block_until_ready(algo.init(seeds))
         init_s = time.perf_counter() - t_init
-        record = config.to_dict()
-        record["run"] = {"seeds": seeds}
-        checkpoint.write_config(out, record)
+        write_run_config(out, config, seeds)
     print(
         f"mbpo-train: compiled the epoch and the evaluation in {compile_s:.1f}s"
         f"{'' if args.resume else ' (with init)'}; init {init_s:.1f}s",

@@ -70,18 +70,17 @@ def test_bad_input_is_one_clear_line(argv, message, tmp_path, capsys):
 
 
 def test_missing_and_corrupt_checkpoints(tmp_path, capsys):
-    from mbpo_jax import checkpoint
     from mbpo_jax.config import preset
+    from scripts.train import write_run_config
 
     assert main(["--resume", str(tmp_path / "absent")]) == 2
     assert "config.json not found" in capsys.readouterr().err
     # a run directory whose checkpoint files were damaged; its config.json is written as a run
-    # writes it, without the run (the module's run would compile again on a second xdist worker)
+    # writes it (`write_run_config`), without the run (the module's run would compile again on
+    # a second xdist worker)
     broken = tmp_path / "broken"
     broken.mkdir()
-    checkpoint.write_config(
-        str(broken), {**preset("point_mass").validate().to_dict(), "run": {"seeds": [0]}}
-    )
+    write_run_config(str(broken), preset("point_mass").validate(), [0])
     ckpt = broken / "checkpoints" / "1"
     ckpt.mkdir(parents=True)
     (ckpt / "_CHECKPOINT_METADATA").write_text("{not json")
