@@ -16,9 +16,13 @@ import math
 import os
 import sys
 import time
+from typing import TYPE_CHECKING
 
 import jax
 import numpy as np
+
+if TYPE_CHECKING:
+    from mbpo_jax.config import MBPOConfig
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -104,7 +108,7 @@ def _resolve_config(args):
     return config.validate(), saved, seeds, out
 
 
-def write_run_config(out: str, config, seeds: list[int]) -> None:
+def write_run_config(out: str, config: MBPOConfig, seeds: list[int]) -> None:
     """Write `out/config.json` as `--resume` reads it: the config and the run's seeds."""
     from mbpo_jax import checkpoint
 
