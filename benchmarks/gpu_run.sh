@@ -2,9 +2,11 @@
 # One GPU-machine call of the benchmark suite: `bash benchmarks/gpu_run.sh PART [ARGS]`.
 # Installs the carried wheels, then runs PART. Make them on the CPU machine with
 # `bash ../shared/device/prepare-wheels.sh trimesh` (MJX 3.17 imports trimesh, which the GPU image
-# lacks) and carry `.whl`. Results go to $RES (default /tmp/res) and are packed into
-# $OUT/results.tgz as they come and on exit, since a call brings back at most 8 files. Parts are
-# sized to end well inside a 10-minute call.
+# lacks) and carry `.whl`; install the project here first (`pip install -e ".[dev]"`), since the
+# script pins each wheel to the version `pip show` reports and stops when a package is missing.
+# Results go to $RES (default /tmp/res) and are packed into $OUT/results.tgz as they come and on
+# exit, since a call brings back at most 8 files. Parts are sized to end well inside a 10-minute
+# call.
 set -uo pipefail
 # SKIP_WHEELS=1: a machine that already has the packages (a CPU dry run of a part)
 if [ -z "${SKIP_WHEELS:-}" ]; then
