@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import math
 import os
@@ -65,8 +66,24 @@ def read_jsonl(path: str) -> list[dict[str, Any]]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+# the libraries whose releases change a benchmark's figures (MuJoCo 4.2.0 rewrote MJX's solver)
+VERSIONED = ("jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "brax")
+
+
+def library_versions() -> dict[str, str | None]:
+    """The installed version of each of `VERSIONED`, None where a package is absent."""
+    out: dict[str, str | None] = {}
+    for name in VERSIONED:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def run_metadata(args: argparse.Namespace | None = None) -> dict[str, Any]:
-    """Where and how a benchmark ran: date, device, host, jax version, command line, arguments."""
+    """Where and how a benchmark ran: date, device, host, jax and library versions, command
+    line, arguments."""
     import jax  # late: reading metrics files must not need a backend
 
     device = jax.devices()[0]
@@ -75,6 +92,7 @@ def run_metadata(args: argparse.Namespace | None = None) -> dict[str, Any]:
         "device": f"{device.platform} {getattr(device, 'device_kind', '')}",
         "host": platform.node(),
         "jax": jax.__version__,
+        "versions": library_versions(),
         "command": " ".join(sys.argv),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }

@@ -931,3 +931,30 @@ def test_committed_cpu_xla_levels_give_the_quoted_figures():
     assert round(one["hopper_first_step_s"], 1) == 42.3
     assert one["hopper_steps"] == flags0["hopper_steps"] == 5
     assert round(flags0["hopper_s"], 2) == 12.02 and round(one["hopper_s"], 2) == 0.06
+
+
+def test_committed_cpu_mujoco_42_pairs_give_the_quoted_figures():
+    # RESULTS.md, "MuJoCo 4.2.0 against 4.1.0" (session AS), and pyproject.toml's bound quote
+    # these: Hopper at batch 64 under each release, three interleaved pairs on this CPU
+    runs = ROOT / "benchmarks" / "runs" / "cpu_session_as"
+    rate = {
+        (pair, v): {
+            r["physics"]: round(r["steps_per_s"])
+            for r in _rows(runs / f"pair{pair}_mujoco{v}.json")
+        }
+        for pair in (1, 2, 3)
+        for v in (41, 42)
+    }
+    assert [rate[p, 41]["solver 4:1"] for p in (1, 2, 3)] == [775, 791, 684]
+    assert [rate[p, 42]["solver 4:1"] for p in (1, 2, 3)] == [690, 807, 745]
+    assert [rate[p, 41]["faithful"] for p in (1, 2, 3)] == [122, 150, 140]
+    assert [rate[p, 42]["faithful"] for p in (1, 2, 3)] == [159, 171, 157]
+    assert [rate[p, v]["fast"] for p in (1, 3) for v in (41, 42)] == [526, 531, 470, 509]
+    # the third pair ran after the results began to record the library versions
+    for v, version in ((41, "4.1.0"), (42, "4.2.0")):
+        meta = json.loads((runs / f"pair3_mujoco{v}.json").read_text())["meta"]
+        assert meta["versions"]["mujoco"] == meta["versions"]["mujoco-mjx"] == version
+        assert all(
+            r["batch"] == 64 and r["newton_loop"] == "while"
+            for r in _rows(runs / f"pair3_mujoco{v}.json")
+        )

@@ -24,3 +24,21 @@ def test_write_results_records_where_and_how(tmp_path):
     meta = out["meta"]
     assert meta["args"] == {"seeds": [1, 8]}
     assert meta["device"].startswith("cpu") and meta["jax"] and len(meta["date"]) == 10
+
+
+def test_results_record_the_library_versions_the_figures_depend_on(tmp_path, monkeypatch):
+    import jaxlib
+    import mujoco
+
+    path = tmp_path / "r.json"
+    logger.write_results(str(path), [])
+    versions = json.loads(path.read_text())["meta"]["versions"]
+    # the modules' own version strings, not the installer's metadata that the logger reads
+    assert versions["mujoco"] == mujoco.__version__
+    assert versions["jaxlib"] == jaxlib.__version__
+    assert set(versions) == set(logger.VERSIONED)
+    monkeypatch.setattr(logger, "VERSIONED", ("mujoco", "no-such-package-mbpo"))
+    assert logger.library_versions() == {
+        "mujoco": mujoco.__version__,
+        "no-such-package-mbpo": None,
+    }
