@@ -109,10 +109,13 @@ def _resolve_config(args):
 
 
 def write_run_config(out: str, config: MBPOConfig, seeds: list[int]) -> None:
-    """Write `out/config.json` as `--resume` reads it: the config and the run's seeds."""
+    """Write `out/config.json` as `--resume` reads it: the config and the run's seeds, with
+    the library versions it ran on (returns move with a MuJoCo or XLA release)."""
     from mbpo_jax import checkpoint
+    from mbpo_jax.logger import library_versions
 
-    checkpoint.write_config(out, {**config.to_dict(), "run": {"seeds": seeds}})
+    run_info = {"seeds": seeds, "versions": library_versions()}
+    checkpoint.write_config(out, {**config.to_dict(), "run": run_info})
 
 
 def _warn_cpu_large_batch(config, num_seeds: int) -> None:

@@ -1,5 +1,6 @@
 """The `mbpo-train` command: outputs, resume, and clear errors on bad input."""
 
+import importlib.metadata
 import json
 import os
 
@@ -27,6 +28,7 @@ def run_dir(tmp_path_factory):
 def test_outputs(run_dir):
     cfg = json.loads(_text(run_dir, "config.json"))
     assert cfg["env"] == "point_mass" and cfg["run"]["seeds"] == [0]
+    assert cfg["run"]["versions"]["mujoco-mjx"] == importlib.metadata.version("mujoco-mjx")
     assert cfg["eval_episodes"] == 4 and cfg["total_steps"] == 200
     lines = read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
     assert [r["epoch"] for r in lines] == [1, 2]
