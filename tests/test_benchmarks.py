@@ -351,9 +351,13 @@ def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path)
     assert all(r["minibatch_steps"] == 2 and r["epochs"] == 1 for r in rows)
     assert all(r["capacity"] == 2000 for r in rows)
     assert all(r["ms_per_step"] > 0 for r in rows)
-    # the kernels of one minibatch step: the same step whatever the trip length
+    # the kernels of one minibatch step: the same step whatever the trip length (the CPU's loop
+    # emitters, mbpo_jax/xla_cpu.py, may leave an elementwise op of one outside a fusion: one
+    # fusion traded for one lone op, in the same count)
     assert rows[0]["trip_kernels"] == sum(rows[0]["trip_kernels_by_op"].values()) > 10
-    assert rows[0]["trip_kernels_by_op"] == rows[1]["trip_kernels_by_op"]
+    by_op = [rows[0]["trip_kernels_by_op"], rows[1]["trip_kernels_by_op"]]
+    assert rows[0]["trip_kernels"] == rows[1]["trip_kernels"]
+    assert sum(abs(by_op[0].get(op, 0) - by_op[1].get(op, 0)) for op in by_op[0] | by_op[1]) <= 2
     # Adam over one flat vector: the same steps, fewer loop-carried buffers to copy
     # at the first call's capacity, so that its tree row is the first call's first (one compile)
     flat_args = ["--rows", "600", "--epochs", "1", "--repeats", "1", "--steps-per-trip", "1"]
@@ -958,3 +962,25 @@ def test_committed_cpu_mujoco_42_pairs_give_the_quoted_figures():
             r["batch"] == 64 and r["newton_loop"] == "while"
             for r in _rows(runs / f"pair3_mujoco{v}.json")
         )
+
+
+def test_committed_cpu_emitter_pairs_give_the_quoted_figures():
+    # mbpo_jax/xla_cpu.py, DEVELOPING.md and RESULTS.md quote these (session AT, this CPU)
+    runs = ROOT / "benchmarks" / "runs" / "cpu_session_at"
+    on = _rows(runs / "xla_level_emitters_on.json")
+    off = _rows(runs / "xla_level_emitters_off.json")
+    assert all("--xla_cpu_use_fusion_emitters=false" in r["xla_flags"] for r in off)
+    assert not any("fusion_emitters" in r["xla_flags"] for r in on)
+    figures = [
+        [
+            (r["level"], round(r["epoch_compile_s"], 1), round(r["hopper_first_step_s"], 1))
+            for r in rows
+        ]
+        for rows in (on, off)
+    ]
+    assert figures == [
+        [("flags", 18.7, 61.5), ("1", 20.4, 57.9)],
+        [("flags", 7.8, 39.8), ("1", 13.2, 55.4)],
+    ]
+    assert [round(r["hopper_s"], 2) for r in on + off] == [18.5, 0.1, 0.35, 0.1]
+    assert all(r["hopper_steps"] == 5 for r in on + off)

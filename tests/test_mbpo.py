@@ -22,6 +22,25 @@ def _copy(tree):
     return jax.tree.map(jnp.copy, tree)
 
 
+def _assert_same_run(got, want, tol):
+    """Two runs that should take the same steps: every integer leaf (keys, counters, buffer
+    positions) equal, every float leaf within `tol`.
+
+    Two different programs (chunked and per-step, one seed and two) round differently under
+    the CPU's loop emitters (mbpo_jax/xla_cpu.py), and SAC's updates grow that: about 1e-2
+    relative on some weights after one learning epoch (bitwise under the MLIR fusion emitters).
+    A wrong key, fit schedule or seed is O(1) off, and shows in the integers first.
+    """
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want), strict=True
+    ):
+        a, b, where = np.asarray(a), np.asarray(b), jax.tree_util.keystr(path)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=tol, atol=tol, err_msg=where)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=where)
+
+
 @pytest.fixture(scope="module")
 def run():
     """Epoch 1 explores (random policy); epochs 2-8 learn, with k = 1, 2, 3, 3, ..."""
@@ -101,8 +120,8 @@ def test_seeds_differ_and_seed0_equals_single_run(run):
     state = single.init(seeds=[0])
     for _ in range(3):
         state, _ = single.train_epoch(state)
-    for a, b in zip(jax.tree.leaves(state.seeds), jax.tree.leaves(states[3].seeds), strict=True):
-        np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), rtol=1e-5, atol=1e-5)
+    seed0 = jax.tree.map(lambda x: x[:1], states[3].seeds)
+    _assert_same_run(state.seeds, seed0, tol=2e-2)  # seen: 3.8e-3 (5.4e-7 under fusion emitters)
 
 
 def test_resume_continues_exactly(run, tmp_path):
@@ -213,7 +232,8 @@ def test_mjx_epoch_traces_with_stable_structure(name):
 
 
 def test_chunked_epoch_equals_the_per_step_epoch(run):
-    """The fit-interval chunks (two `lax.cond`s per chunk) replay the per-step epoch exactly."""
+    """The fit-interval chunks (two `lax.cond`s per chunk) replay the per-step epoch: the same
+    keys, fits and buffer positions, the same floats up to rounding (`_assert_same_run`)."""
     algo, states, metrics = run
     assert algo.chunk_steps == 50  # the point mass fits every 50 steps, after 100 exploring
     per_step = jax.jit(algo._epoch_per_step)
@@ -221,10 +241,9 @@ def test_chunked_epoch_equals_the_per_step_epoch(run):
     for epoch in range(2):  # one exploration epoch, one learning epoch with two fits
         seeds, step, outs = per_step(state)
         state, m = algo._epoch_metrics(state, seeds, step, *outs)
-        for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(states[epoch + 1]), strict=True):
-            np.testing.assert_array_equal(a, b)
+        _assert_same_run(state, states[epoch + 1], tol=2e-2)  # seen: 7e-3 relative
         for name, v in jax.device_get(m).items():
-            np.testing.assert_allclose(v, metrics[epoch][name], rtol=1e-6, err_msg=name)
+            np.testing.assert_allclose(v, metrics[epoch][name], rtol=2e-2, atol=2e-2, err_msg=name)
 
 
 def _conds_in_loop_bodies(jaxpr, length, found=None):
