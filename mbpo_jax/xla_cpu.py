@@ -1,10 +1,13 @@
-"""XLA flags that make the CPU backend compile faster, set by the command-line tools and tests.
+"""XLA flags that make the CPU backend compile faster at low optimisation levels.
 
-On a CPU most of a short run is compiling: the README's quick start spent 280 of its 316 s in
-XLA (benchmarks/RESULTS.md, "Hopper quick start, CPU"). XLA's newer MLIR fusion emitters for
-the CPU take about twice as long to compile the same programs as the loop emitters they
-replace (`benchmarks/cpu_compile.py`: a point-mass MBPO epoch 12.2 -> 6.6 s, a HalfCheetah
-step 11.6 -> 5.3 s, on a 2-core CPU), so the tools switch them off.
+The test suite compiles at LLVM level 0 (tests/conftest.py), where XLA's newer MLIR fusion
+emitters for the CPU take about twice as long as the loop emitters they replace: a point-mass
+MBPO epoch took 18.7 s against 7.8 s, a Hopper step (compile and first step) 61.5 s against
+39.8 s, on a 2-core CPU (`benchmarks/xla_level.py` under each XLA_FLAGS; benchmarks/RESULTS.md,
+"The CPU's loop emitters"), and the loop emitters' level-0 code runs MJX far faster. At XLA's
+default level 3 they save nothing: the README's quick start compiled in 279.1 s with them
+(session AT) against 280.1 s without (session AS, the same VM), so `mbpo-train` leaves XLA's
+choice alone.
 
 The flags touch only the CPU backend's code generation: a GPU or TPU program is compiled as
 before. XLA reads `XLA_FLAGS` once, when JAX first initialises a backend, so `prefer` must run

@@ -94,10 +94,8 @@ def build_config(args: argparse.Namespace):
 def main(argv=None) -> None:
     import json
 
-    from mbpo_jax import xla_cpu
     from mbpo_jax.planners.agent import MBRLAgent
 
-    xla_cpu.prefer()  # before the first computation: XLA reads its flags once
     args = parse_args(argv)
     config = build_config(args)
     agent = MBRLAgent(config)

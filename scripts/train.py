@@ -64,10 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mbpo_jax import xla_cpu
     from mbpo_jax.checkpoint import CheckpointError
 
-    xla_cpu.prefer()  # before the first computation: XLA reads its flags once
     args = build_parser().parse_args(argv)
     try:
         return run(args)

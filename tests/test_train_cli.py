@@ -123,21 +123,3 @@ def test_first_line_names_the_physics_before_the_compile(tmp_path, monkeypatch, 
     with pytest.raises(RuntimeError, match="compile reached"):
         main([*QUICK, "--total-steps", "100", "--out", str(tmp_path / "run")])
     assert "mbpo-train: point_mass (faithful physics), 1 seed(s)" in capsys.readouterr().out
-
-
-@pytest.mark.parametrize("given", ["", "--xla_cpu_use_fusion_emitters=true"])
-def test_sets_the_cpu_compile_flags_first_and_keeps_the_users(given, tmp_path, monkeypatch):
-    # before the arguments are even parsed, so no path through main reaches a computation
-    # first (this process's backend already runs on conftest's flags; only the variable shows)
-    from mbpo_jax import xla_cpu
-    from scripts.plan import main as plan_main
-
-    monkeypatch.setenv("XLA_FLAGS", given)
-    with pytest.raises(SystemExit):
-        main(["--no-such-option"])
-    expected = given or " ".join(xla_cpu.fast_compile_flags())
-    assert os.environ["XLA_FLAGS"] == expected
-    monkeypatch.setenv("XLA_FLAGS", given)
-    with pytest.raises(SystemExit):
-        plan_main(["--no-such-option"])
-    assert os.environ["XLA_FLAGS"] == expected
