@@ -1,10 +1,11 @@
 """XLA flags that make the CPU backend compile faster at low optimisation levels.
 
 The test suite compiles at LLVM level 0 (tests/conftest.py), where XLA's newer MLIR fusion
-emitters for the CPU take about twice as long as the loop emitters they replace: a point-mass
-MBPO epoch took 18.7 s against 7.8 s, a Hopper step (compile and first step) 61.5 s against
-39.8 s, on a 2-core CPU (`benchmarks/xla_level.py` under each XLA_FLAGS; benchmarks/RESULTS.md,
-"The CPU's loop emitters"), and the loop emitters' level-0 code runs MJX far faster. At XLA's
+emitters for the CPU compile slower than the loop emitters they replace: a point-mass MBPO
+epoch took 13.1-18.7 s against 7.8-8.6 s, a Hopper step (compile and first step) 45.7-61.5 s
+against 37.8-39.8 s, on a 2-core CPU (`benchmarks/xla_level.py` under each XLA_FLAGS;
+benchmarks/RESULTS.md, "The CPU's loop emitters"), and the suite's cold run 1,132.6 s against
+761.4 s; the loop emitters' level-0 code also runs MJX far faster. At XLA's
 default level 3 they save nothing: the README's quick start compiled in 279.1 s with them
 (session AT) against 280.1 s without (session AS, the same VM), so `mbpo-train` leaves XLA's
 choice alone.

@@ -37,12 +37,12 @@ os.environ.setdefault(
 _LEVEL_GIVEN = os.environ["MBPO_TEST_XLA_LEVEL_GIVEN"] == "1"
 if not _LEVEL_GIVEN and _LEVEL_FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_LEVEL_FLAG}=0").strip()
-# and the CPU's loop emitters, as mbpo-train uses them, where this jaxlib has them: they compile
-# the suite's programs in about half the time of the MLIR fusion emitters (mbpo_jax/xla_cpu.py;
-# the suite's cold run 1,133 -> 761 s on one VM, RESULTS.md). Their level-0 code also runs MJX
-# far faster (five Hopper steps at batch 24: 0.35 s against 18.50), but compiling
-# `jit_many_steps`' programs at level 0 too made their three files no faster beyond this VM's
-# noise (a trial in session AT), so those stay at level 1.
+# and the CPU's loop emitters, where this jaxlib has them: at level 0 they compile the suite's
+# programs faster than the MLIR fusion emitters (mbpo_jax/xla_cpu.py; the suite's cold run
+# 1,133 -> 761 s on one VM, RESULTS.md; at mbpo-train's level 3 they save nothing). Their
+# level-0 code also runs MJX far faster (five Hopper steps at batch 24: 0.35 s against 18.50),
+# but compiling `jit_many_steps`' programs at level 0 too made their three files no faster
+# beyond this VM's noise (a trial in session AT), so those stay at level 1.
 xla_cpu.prefer()
 
 if os.environ.get("MBPO_TEST_JAX_CACHE", "1") != "0":

@@ -965,22 +965,28 @@ def test_committed_cpu_mujoco_42_pairs_give_the_quoted_figures():
 
 
 def test_committed_cpu_emitter_pairs_give_the_quoted_figures():
-    # mbpo_jax/xla_cpu.py, DEVELOPING.md and RESULTS.md quote these (session AT, this CPU)
+    # mbpo_jax/xla_cpu.py, DEVELOPING.md and RESULTS.md quote these (session AT, this CPU): two
+    # pairs, fusion emitters first in the first and last in the second
     runs = ROOT / "benchmarks" / "runs" / "cpu_session_at"
-    on = _rows(runs / "xla_level_emitters_on.json")
-    off = _rows(runs / "xla_level_emitters_off.json")
-    assert all("--xla_cpu_use_fusion_emitters=false" in r["xla_flags"] for r in off)
-    assert not any("fusion_emitters" in r["xla_flags"] for r in on)
-    figures = [
-        [
-            (r["level"], round(r["epoch_compile_s"], 1), round(r["hopper_first_step_s"], 1))
+    figures = {}
+    for name in ("on", "off", "off2", "on2"):
+        rows = _rows(runs / f"xla_level_emitters_{name}.json")
+        loop = all("--xla_cpu_use_fusion_emitters=false" in r["xla_flags"] for r in rows)
+        assert loop == name.startswith("off")
+        assert loop or not any("fusion_emitters" in r["xla_flags"] for r in rows)
+        assert [r["level"] for r in rows] == ["flags", "1"]
+        assert all(r["hopper_steps"] == 5 for r in rows)
+        figures[name] = [
+            (
+                round(r["epoch_compile_s"], 1),
+                round(r["hopper_first_step_s"], 1),
+                round(r["hopper_s"], 2),
+            )
             for r in rows
         ]
-        for rows in (on, off)
-    ]
-    assert figures == [
-        [("flags", 18.7, 61.5), ("1", 20.4, 57.9)],
-        [("flags", 7.8, 39.8), ("1", 13.2, 55.4)],
-    ]
-    assert [round(r["hopper_s"], 2) for r in on + off] == [18.5, 0.1, 0.35, 0.1]
-    assert all(r["hopper_steps"] == 5 for r in on + off)
+    assert figures == {
+        "on": [(18.7, 61.5, 18.5), (20.4, 57.9, 0.1)],
+        "off": [(7.8, 39.8, 0.35), (13.2, 55.4, 0.1)],
+        "off2": [(8.6, 37.8, 0.34), (12.4, 46.8, 0.09)],
+        "on2": [(13.1, 45.7, 17.24), (21.6, 65.8, 0.11)],
+    }
