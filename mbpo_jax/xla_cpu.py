@@ -5,10 +5,9 @@ emitters for the CPU compile slower than the loop emitters they replace: a point
 epoch took 13.1-18.7 s against 7.8-8.6 s, a Hopper step (compile and first step) 45.7-61.5 s
 against 37.8-39.8 s, on a 2-core CPU (`benchmarks/xla_level.py` under each XLA_FLAGS;
 benchmarks/RESULTS.md, "The CPU's loop emitters"), and the suite's cold run 1,132.6 s against
-761.4 s; the loop emitters' level-0 code also runs MJX far faster. At XLA's
-default level 3 they save nothing: the README's quick start compiled in 279.1 s with them
-(session AT) against 280.1 s without (session AS, the same VM), so `mbpo-train` leaves XLA's
-choice alone.
+761.4 s; the loop emitters' level-0 code also runs MJX far faster. At XLA's default level 3
+they save nothing: the README's quick start compiled in 279.1 s with them (session AT) against
+280.1 s without (session AS, the same VM), so `mbpo-train` leaves XLA's choice alone.
 
 The flags touch only the CPU backend's code generation: a GPU or TPU program is compiled as
 before. XLA reads `XLA_FLAGS` once, when JAX first initialises a backend, so `prefer` must run

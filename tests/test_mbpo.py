@@ -27,7 +27,7 @@ def _assert_same_run(got, want, tol):
     positions) equal, every float leaf within `tol`.
 
     Two different programs (chunked and per-step, one seed and two) round differently under
-    the CPU's loop emitters (mbpo_jax/xla_cpu.py), and SAC's updates grow that: about 1e-2
+    the CPU's loop emitters (mbpo_jax/xla_cpu.py), and SAC's updates grow that: about 7e-3
     relative on some weights after one learning epoch (bitwise under the MLIR fusion emitters).
     A wrong key, fit schedule or seed is O(1) off, and shows in the integers first.
     """
