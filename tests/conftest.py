@@ -35,8 +35,8 @@ os.environ.setdefault(
     "MBPO_TEST_XLA_LEVEL_GIVEN", str(int(_LEVEL_FLAG in os.environ.get("XLA_FLAGS", "")))
 )
 _LEVEL_GIVEN = os.environ["MBPO_TEST_XLA_LEVEL_GIVEN"] == "1"
-if not _LEVEL_GIVEN and _LEVEL_FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_LEVEL_FLAG}=0").strip()
+if not _LEVEL_GIVEN:
+    xla_cpu.prefer((f"{_LEVEL_FLAG}=0",))
 # and the CPU's loop emitters, where this jaxlib has them: at level 0 they compile the suite's
 # programs faster than the MLIR fusion emitters (mbpo_jax/xla_cpu.py; the suite's cold run
 # 1,133 -> 761 s on one VM, RESULTS.md; at mbpo-train's level 3 they save nothing). Their
