@@ -135,6 +135,46 @@ def test_committed_proof_run_gives_the_quoted_figures(capsys):
     assert "| 125000 | 2773.3 +- 917.6 | 4 | 3208.3 at 100000 |" in capsys.readouterr().out
 
 
+def test_committed_4_seed_50_env_proof_run_gives_the_quoted_figures(capsys):
+    """README.md and RESULTS.md (session AZ) quote this `hopper-vec50` run; recompute them."""
+    run, config = _committed_run("benchmarks/runs/hopper_vec50_4seeds_125k_h100_session_az")
+    assert config["run"]["seeds"] == [0, 1, 2, 3]
+    quoted = override(preset("hopper-vec50"), ["eval_every=25", "eval_episodes=10"])
+    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    with open(os.path.join(run, "gpu.txt")) as f:
+        assert "H100" in f.read()
+    with open(os.path.join(run, "hopper_train.log")) as f:
+        log = f.read()
+    assert "compiled the epoch and the evaluation in 126.7s" in log
+    assert "mbpo-train: done in 1092.2s" in log
+    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+    assert [r["epoch"] for r in records] == list(range(1, 126))
+    evals = {
+        r["env_steps"]: np.asarray(r["eval/return_mean"])
+        for r in records
+        if "eval/return_mean" in r
+    }
+    assert sorted(evals) == [25_000, 50_000, 75_000, 100_000, 125_000]
+    # population std over the 4 seeds' 10-episode means, as the tables print it
+    spread = {n: f"{e.mean():.1f} +- {e.std():.1f}" for n, e in evals.items()}
+    assert (spread[100_000], spread[125_000]) == ("3351.6 +- 147.6", "3379.5 +- 133.7")
+    assert [round(float(x), 1) for x in evals[125_000]] == [3472.3, 3545.2, 3218.4, 3282.0]
+    assert records[-1]["eval/length_mean"] == [1000.0, 1000.0, 1000.0, 933.0]
+    assert {round(r["memory/peak_gib"], 2) for r in records} == {3.33}
+    args = [run, "--summary", "--timing", "--fit-cost", "--labels", "r"]
+    assert plot_curves.main(args) == 0
+    out = capsys.readouterr().out
+    assert "| r | 125 | 125000 | 126.7 | 925.4 | 32.9 | 1085.0 | 4.38 (19.8) | 10.17 (8.8) |" in out
+    assert "| r | 120 | 3.73 | 0.327 | 77.2 | 10.24 | 5.80 | 0.22 |" in out
+    # its epochs against those of session AF's one seed of the same preset
+    one_seed, _ = _committed_run(
+        "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af"
+    )
+    one = plot_curves.read_records(os.path.join(one_seed, "metrics.jsonl"))
+    ratio = sum(r["time/epoch"] for r in records) / sum(r["time/epoch"] for r in one)
+    assert round(ratio, 2) == 1.86
+
+
 def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
     """Epoch times built from known costs: 2 s fixed, 0.5 ms a fit step, 30 ms a rollout step."""
     records = [{"epoch": 1, "time/epoch": 1.0, "model/fits": [0, 0], "model/epochs": [None, None]}]
