@@ -39,13 +39,12 @@ def test_round_trip_with_empty_leaves(tmp_path):
 
 # Orbax reads a checkpoint's arrays as concurrent coroutines; when the damaged files make one
 # fail, it abandons the others mid-read, and Python reports each as an unraisable exception
-# when it is collected. Collecting them at the end of the test reports most of them here, where
-# this filter applies, rather than under whichever test comes next (a few still finish later on
-# orbax's threads). A coroutine abandoned before it first ran is reported instead as a
-# RuntimeWarning "never awaited" (session AZ's CI run showed one). The CheckpointError itself is
-# checked below.
+# when it is collected (or as an "Event loop is closed" one from orbax's threads). Collecting
+# them at the end of the test reports most of them here, where this filter applies. A few
+# finish later and are reported under whichever test comes next, as unraisable exceptions or
+# "never awaited" RuntimeWarnings of orbax's read coroutine: pyproject.toml filters those by the
+# coroutine's name. The CheckpointError itself is checked below.
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-@pytest.mark.filterwarnings("ignore:coroutine '.*' was never awaited:RuntimeWarning")
 def test_missing_mismatched_and_corrupt(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="does not exist"):
         checkpoint.restore(str(tmp_path / "nope"), _state())
