@@ -161,9 +161,16 @@ def test_committed_4_seed_50_env_proof_run_gives_the_quoted_figures(capsys):
     assert [round(float(x), 1) for x in evals[125_000]] == [3472.3, 3545.2, 3218.4, 3282.0]
     assert records[-1]["eval/length_mean"] == [1000.0, 1000.0, 1000.0, 933.0]
     assert {round(r["memory/peak_gib"], 2) for r in records} == {3.33}
-    args = [run, "--summary", "--timing", "--fit-cost", "--labels", "r"]
+    args = [run, "--summary", "--evals", "--timing", "--fit-cost", "--labels", "r"]
     assert plot_curves.main(args) == 0
     out = capsys.readouterr().out
+    for row in [
+        "| r | 25000 | 253.2, 328.5, 303.3, 163.2 | 262.0 +- 63.2 |",
+        "| r | 50000 | 1876.9, 2245.2, 997.2, 1391.8 | 1627.8 +- 473.4 |",
+        "| r | 75000 | 3440.3, 3103.5, 2903.6, 3401.4 | 3212.2 +- 220.7 |",
+        "| r | 100000 | 3496.1, 3326.9, 3120.7, 3462.8 | 3351.6 +- 147.6 |",
+    ]:
+        assert row in out
     assert "| r | 125 | 125000 | 126.7 | 925.4 | 32.9 | 1085.0 | 4.38 (19.8) | 10.17 (8.8) |" in out
     assert "| r | 120 | 3.73 | 0.327 | 77.2 | 10.24 | 5.80 | 0.22 |" in out
     # its epochs against those of session AF's one seed of the same preset
