@@ -964,6 +964,31 @@ def test_committed_cpu_mujoco_42_pairs_give_the_quoted_figures():
         )
 
 
+def test_committed_h100_mujoco_42_runs_give_the_quoted_figures():
+    # RESULTS.md (session BA) and pyproject.toml's bound quote these: Hopper at batch 200 with
+    # `solver 4:1` under each release on one H100, in the order 4.1, 4.2, 4.1, 4.2
+    runs = ROOT / "benchmarks" / "runs" / "h100_profiles_session_ba"
+    assert "H100" in (runs / "gpu.txt").read_text()
+    rate = {}
+    for n, v in ((1, 41), (2, 42), (3, 41), (4, 42)):
+        data = json.loads((runs / f"run{n}_mujoco{v}.json").read_text())
+        version = f"{v // 10}.{v % 10}.0"
+        assert (
+            data["meta"]["versions"]["mujoco"] == data["meta"]["versions"]["mujoco-mjx"] == version
+        )
+        (row,) = data["rows"]
+        assert (row["batch"], row["physics"], row["newton_loop"]) == (200, "solver 4:1", "while")
+        rate.setdefault(v, []).append(row["steps_per_s"])
+    assert [round(r) for r in rate[41]] == [18404, 17764]
+    assert [round(r) for r in rate[42]] == [18111, 18213]
+    mean = {v: sum(r) / len(r) for v, r in rate.items()}
+    assert (round(mean[41]), round(mean[42]), round(mean[42] / mean[41], 3)) == (
+        18084,
+        18162,
+        1.004,
+    )
+
+
 def test_committed_cpu_emitter_pairs_give_the_quoted_figures():
     # mbpo_jax/xla_cpu.py, DEVELOPING.md and RESULTS.md quote these (session AT, this CPU): two
     # pairs, fusion emitters first in the first and last in the second

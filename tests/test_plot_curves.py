@@ -227,6 +227,8 @@ def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
 # `--preset hopper-vec --set num_envs=50 --set 'physics=solver 4:1'`, now `hopper-vec50`.
 EVALS = ["eval_every=25", "eval_episodes=10"]
 LEAFWISE = [*EVALS, "ensemble.flat_adam=false"]
+FLOAT32_50_ENV_RUN = "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af"
+BFLOAT16_RUN = "benchmarks/runs/hopper_vec50_1seed_bf16_125k_h100_session_ba"
 ONE_SEED_RUNS = {
     "benchmarks/runs/hopper_vec_1seed_25envs_125k_h200_session_u": (
         "hopper-vec25",
@@ -264,12 +266,21 @@ ONE_SEED_RUNS = {
         "| r | 125 | 125000 | 113.8 | 496.8 | 28.4 | 639.0 | 2.73 (18.8) | 4.90 (8.4) |",
         "| r | 120 | 2.66 | 0.165 | -0.4 | 4.91 | 2.26 | 0.01 |",
     ),
+    BFLOAT16_RUN: (
+        "hopper-vec50",
+        [*LEAFWISE, "sac.matmul_dtype=bfloat16", "ensemble.matmul_dtype=bfloat16"],
+        "H100",
+        "mbpo-train: done in 612.7s",
+        "| r | 125000 | 3479.7 +- 0.0 | 1 | 3479.7 at 125000 |",
+        "| r | 125 | 125000 | 144.5 | 436.3 | 28.8 | 609.6 | 2.43 (20.3) | 4.29 (8.5) |",
+        "| r | 120 | 2.37 | 0.141 | -2.7 | 4.30 | 1.95 | 0.01 |",
+    ),
 }
 
 
 @pytest.mark.parametrize("path", sorted(ONE_SEED_RUNS))
 def test_committed_one_seed_runs_give_the_quoted_figures(path, capsys):
-    """README.md and RESULTS.md quote these runs (sessions U, V, W, AF); recompute them."""
+    """README.md and RESULTS.md quote these runs (sessions U, V, W, AF, BA); recompute them."""
     name, overrides, card, done, *rows = ONE_SEED_RUNS[path]
     run, config = _committed_run(path)
     assert (config["total_steps"], config["run"]["seeds"]) == (125_000, [0])
@@ -520,11 +531,32 @@ def test_committed_cpu_env_count_check_pooled_over_ten_and_twelve_seeds(capsys):
     assert _differences(ne50, ne25) == [(57.6, 37.3), (76.6, 71.9), (200.2, 103.2)]
 
 
+def test_committed_bfloat16_run_against_float32_gives_the_quoted_figures():
+    """README.md and RESULTS.md (session BA) set one bfloat16 seed against AF's float32 run."""
+    runs = {}
+    for path in (FLOAT32_50_ENV_RUN, BFLOAT16_RUN):
+        run, config = _committed_run(path)
+        with open(os.path.join(run, "hopper_train.log")) as f:
+            log = f.read()
+        done = float(log.split("mbpo-train: done in ")[1].split("s")[0])
+        compiled = float(log.split("evaluation in ")[1].split("s")[0])
+        records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+        evals = [round(r["eval/return_mean"][0], 1) for r in records if "eval/return_mean" in r]
+        runs[path] = (config, round(done - compiled, 1), records, evals)
+    f32, bf16 = runs[FLOAT32_50_ENV_RUN], runs[BFLOAT16_RUN]
+    assert f32[0]["run"]["seeds"] == bf16[0]["run"]["seeds"] == [0]
+    assert (f32[1], bf16[1]) == (527.5, 468.2)  # the run without its compile, s
+    assert f32[3] == [285.9, 2420.0, 3410.2, 3549.3, 3532.0]
+    assert bf16[3] == [251.0, 3114.5, 2574.5, 3466.3, 3479.7]
+    epochs = [sum(r["time/epoch"] for r in run[2]) for run in (f32, bf16)]
+    assert round(epochs[1] / epochs[0], 3) == 0.878
+    peaks = [{round(r["memory/peak_gib"], 2) for r in run[2]} for run in (f32, bf16)]
+    assert peaks == [{0.86}, {0.78}]
+
+
 def test_committed_50_env_run_gives_the_quoted_epoch_times():
     """RESULTS.md (session AF) quotes the 50-env run's learning-epoch times; recompute them."""
-    run, config = _committed_run(
-        "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af"
-    )
+    run, config = _committed_run(FLOAT32_50_ENV_RUN)
     records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
     exploring = config["init_exploration_steps"] // config["steps_per_epoch"]
     learning = {r["epoch"]: r["time/epoch"] for r in records if r["epoch"] > exploring}
