@@ -548,6 +548,14 @@ def test_committed_bfloat16_run_against_float32_gives_the_quoted_figures():
     assert (f32[1], bf16[1]) == (527.5, 468.2)  # the run without its compile, s
     assert f32[3] == [285.9, 2420.0, 3410.2, 3549.3, 3532.0]
     assert bf16[3] == [251.0, 3114.5, 2574.5, 3466.3, 3479.7]
+    lengths = [
+        [round(r["eval/length_mean"][0]) for r in run[2] if "eval/length_mean" in r]
+        for run in (f32, bf16)
+    ]  # mean episode lengths over the 10 episodes, as `--evals` prints them
+    assert lengths == [
+        [115.0, 754.0, 1000.0, 1000.0, 1000.0],
+        [111.0, 1000.0, 758.0, 1000.0, 1000.0],
+    ]
     epochs = [sum(r["time/epoch"] for r in run[2]) for run in (f32, bf16)]
     assert round(epochs[1] / epochs[0], 3) == 0.878
     peaks = [{round(r["memory/peak_gib"], 2) for r in run[2]} for run in (f32, bf16)]
