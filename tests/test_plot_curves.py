@@ -102,6 +102,9 @@ def test_timing_sums_the_run_and_its_quarters(tmp_path, capsys):
 
 
 PROOF_RUN = "benchmarks/runs/hopper_vec_4seeds_125k_session_s"
+# one seed of `hopper-vec50` to 125k on an H100: float32 (session AF), bfloat16 (session BA)
+FLOAT32_50_ENV_RUN = "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af"
+BFLOAT16_RUN = "benchmarks/runs/hopper_vec50_1seed_bf16_125k_h100_session_ba"
 
 
 def _write_config(folder, config: MBPOConfig) -> None:
@@ -174,9 +177,7 @@ def test_committed_4_seed_50_env_proof_run_gives_the_quoted_figures(capsys):
     assert "| r | 125 | 125000 | 126.7 | 925.4 | 32.9 | 1085.0 | 4.38 (19.8) | 10.17 (8.8) |" in out
     assert "| r | 120 | 3.73 | 0.327 | 77.2 | 10.24 | 5.80 | 0.22 |" in out
     # its epochs against those of session AF's one seed of the same preset
-    one_seed, _ = _committed_run(
-        "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af"
-    )
+    one_seed, _ = _committed_run(FLOAT32_50_ENV_RUN)
     one = plot_curves.read_records(os.path.join(one_seed, "metrics.jsonl"))
     ratio = sum(r["time/epoch"] for r in records) / sum(r["time/epoch"] for r in one)
     assert round(ratio, 2) == 1.86
@@ -227,8 +228,6 @@ def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
 # `--preset hopper-vec --set num_envs=50 --set 'physics=solver 4:1'`, now `hopper-vec50`.
 EVALS = ["eval_every=25", "eval_episodes=10"]
 LEAFWISE = [*EVALS, "ensemble.flat_adam=false"]
-FLOAT32_50_ENV_RUN = "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af"
-BFLOAT16_RUN = "benchmarks/runs/hopper_vec50_1seed_bf16_125k_h100_session_ba"
 ONE_SEED_RUNS = {
     "benchmarks/runs/hopper_vec_1seed_25envs_125k_h200_session_u": (
         "hopper-vec25",
@@ -257,7 +256,7 @@ ONE_SEED_RUNS = {
         "| r | 125 | 125000 | 123.9 | 534.5 | 43.0 | 701.4 | 3.17 (23.2) | 5.15 (8.0) |",
         "| r | 120 | 3.03 | 0.165 | -2.6 | 5.15 | 2.14 | 0.01 |",
     ),
-    "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af": (
+    FLOAT32_50_ENV_RUN: (
         "hopper-vec50",
         EVALS,
         "H100",
