@@ -989,6 +989,155 @@ def test_committed_h100_mujoco_42_runs_give_the_quoted_figures():
     )
 
 
+PROFILES_BB = ROOT / "benchmarks" / "runs" / "h100_profiles_session_bb"
+BB_FILES = {
+    # name: (seeds, bfloat16 products?); "_b" the second bfloat16 set, run 8, 1, 16 seeds
+    "e50_bf16_s1": (1, True),
+    "e50_bf16_s8": (8, True),
+    "e50_f32_s1": (1, False),
+    "e50_f32_s8": (8, False),
+    "e50_ls1_s16": (16, False),
+    "e50_bf16_s8_b": (8, True),
+    "e50_bf16_s1_b": (1, True),
+    "e50_bf16_s16_b": (16, True),
+}
+
+
+def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
+    """RESULTS.md (session BB) quotes these result files; recompute its figures from them."""
+    assert "H100" in (PROFILES_BB / "gpu.txt").read_text()
+    bf16 = ["sac.matmul_dtype=bfloat16", "ensemble.matmul_dtype=bfloat16"]
+    rows = {}
+    for name, (seeds, low) in BB_FILES.items():
+        (row,) = _rows(PROFILES_BB / f"{name}.json")
+        assert row["seeds"] == seeds and "ensemble.flat_adam=false" in row["overrides"]
+        assert all(o in row["overrides"] for o in bf16) == low
+        assert low or not any(o in row["overrides"] for o in bf16)  # neither, in float32
+        rows[name] = row
+    # the 16-seed float32 file names hopper-vec's overrides; they make hopper-vec50
+    assert {"num_envs=50", "physics=solver 4:1"} <= set(rows["e50_ls1_s16"]["overrides"])
+
+    def epochs(name):
+        return [round(e, 2) for e in rows[name]["epoch_s_all"]]
+
+    assert {n: epochs(n) for n in rows} == {
+        "e50_bf16_s1": [2.51, 3.18, 2.94],
+        "e50_bf16_s8": [5.23, 6.31, 7.51],
+        "e50_f32_s1": [2.86, 3.15, 3.27],
+        "e50_f32_s8": [5.56, 7.06, 8.79],
+        "e50_ls1_s16": [7.89, 11.54, 13.15],
+        "e50_bf16_s8_b": [5.16, 6.44, 7.25],
+        "e50_bf16_s1_b": [2.49, 2.91, 3.14],
+        "e50_bf16_s16_b": [7.64, 9.77, 11.09],
+    }
+    assert {n: [int(s) for s in r["fit_steps"]] for n, r in rows.items()} == {
+        "e50_bf16_s1": [745, 4952, 3619],
+        "e50_bf16_s8": [1695, 4088, 4829],
+        "e50_f32_s1": [735, 2208, 2849],
+        "e50_f32_s8": [1505, 4640, 8305],
+        "e50_ls1_s16": [1280, 5232, 5522],
+        "e50_bf16_s8_b": [1705, 4056, 6116],
+        "e50_bf16_s1_b": [655, 3328, 4829],
+        "e50_bf16_s16_b": [1705, 5144, 5742],
+    }
+    assert {n: (round(r["compile_s"], 1), round(r["peak_gib"], 2)) for n, r in rows.items()} == {
+        "e50_bf16_s1": (101.4, 0.95),
+        "e50_bf16_s8": (113.0, 7.02),
+        "e50_f32_s1": (108.1, 1.03),
+        "e50_f32_s8": (120.4, 7.43),
+        "e50_ls1_s16": (115.4, 14.76),
+        "e50_bf16_s8_b": (119.1, 7.02),
+        "e50_bf16_s1_b": (118.5, 0.95),
+        "e50_bf16_s16_b": (116.5, 13.96),
+    }
+
+    def ratios(many, one):
+        pairs = zip(rows[one]["epoch_s_all"], rows[many]["epoch_s_all"], strict=True)
+        return [round(b / a, 2) for a, b in pairs]
+
+    assert ratios("e50_f32_s8", "e50_f32_s1") == [1.95, 2.24, 2.69]
+    assert ratios("e50_bf16_s8", "e50_bf16_s1") == [2.09, 1.98, 2.55]
+    assert ratios("e50_bf16_s8_b", "e50_bf16_s1_b") == [2.07, 2.21, 2.31]
+    assert ratios("e50_ls1_s16", "e50_f32_s1") == [2.76, 3.67, 4.02]
+    assert ratios("e50_bf16_s16_b", "e50_bf16_s1_b") == [3.07, 3.35, 3.54]
+    assert ratios("e50_bf16_s8", "e50_f32_s1") == [1.83, 2.01, 2.30]
+    assert ratios("e50_bf16_s1", "e50_f32_s1") == [0.88, 1.01, 0.90]
+    assert ratios("e50_bf16_s8", "e50_f32_s8") == [0.94, 0.89, 0.86]
+
+    def total(*names):
+        return sum(sum(rows[n]["epoch_s_all"]) for n in names)
+
+    # the three epochs' sums: 8 seeds over 1, each product type
+    assert round(total("e50_f32_s8") / total("e50_f32_s1"), 2) == 2.31
+    both = total("e50_bf16_s8", "e50_bf16_s8_b") / total("e50_bf16_s1", "e50_bf16_s1_b")
+    assert round(both, 2) == 2.21
+    # seed-epochs a second, many seeds against one
+    gain = {
+        "f32 8": 8 * total("e50_f32_s1") / total("e50_f32_s8"),
+        "f32 16": 16 * total("e50_f32_s1") / total("e50_ls1_s16"),
+        "bf16 16": 16 * total("e50_bf16_s1_b") / total("e50_bf16_s16_b"),
+    }
+    assert {k: round(v, 2) for k, v in gain.items()} == {
+        "f32 8": 3.46,
+        "f32 16": 4.55,
+        "bf16 16": 4.79,
+    }
+    # least squares over all eight files: a fixed part per file, a step cost per fit program
+    combine = _load("profile_epoch").combine
+    split = combine([str(PROFILES_BB / f"{n}.json") for n in BB_FILES])
+    assert [round(r["fixed_s"], 2) for r in split["rows"]] == [
+        2.39,
+        4.43,
+        2.71,
+        4.85,
+        6.44,
+        4.14,
+        2.38,
+        6.24,
+    ]
+    cost = {
+        (k.split(" S=")[1].split()[0], "bfloat16" in k): round(v, 3)
+        for k, v in split["ms_per_fit_step"].items()
+    }
+    assert cost == {
+        ("1", False): 0.195,
+        ("1", True): 0.158,
+        ("8", False): 0.474,
+        ("8", True): 0.542,
+        ("16", False): 1.103,
+        ("16", True): 0.775,
+    }
+    assert round(split["mean_abs_residual_s"], 3) == 0.152
+    # the first pair alone moves the 8-seed bfloat16 step: the split does not resolve it
+    first = combine([str(PROFILES_BB / f"{n}.json") for n in list(BB_FILES)[:4]])
+    assert [round(r["fixed_s"], 2) for r in first["rows"]] == [2.38, 4.01, 2.71, 4.85]
+    assert [round(v, 3) for v in first["ms_per_fit_step"].values()] == [0.195, 0.16, 0.474, 0.662]
+    assert round(first["mean_abs_residual_s"], 3) == 0.072
+
+
+def test_committed_h100_mujoco_42_fast_runs_give_the_quoted_figures():
+    # RESULTS.md (session BB) quotes these: Hopper at batch 40 with `fast` (4:8) under each
+    # release on one H100, in the order 4.1, 4.2, 4.1, 4.2
+    rate = {}
+    for n, v in ((1, 41), (2, 42), (3, 41), (4, 42)):
+        data = json.loads((PROFILES_BB / f"run{n}_mujoco{v}_fast.json").read_text())
+        version = f"{v // 10}.{v % 10}.0"
+        assert (
+            data["meta"]["versions"]["mujoco"] == data["meta"]["versions"]["mujoco-mjx"] == version
+        )
+        (row,) = data["rows"]
+        assert (row["batch"], row["physics"], row["newton_loop"]) == (40, "fast", "while")
+        rate.setdefault(v, []).append(row["steps_per_s"])
+    assert [round(r) for r in rate[41]] == [3234, 3259]
+    assert [round(r) for r in rate[42]] == [3235, 3287]
+    mean = {v: sum(r) / len(r) for v, r in rate.items()}
+    assert (round(mean[41]), round(mean[42]), round(mean[42] / mean[41], 3)) == (
+        3247,
+        3261,
+        1.004,
+    )
+
+
 def test_committed_cpu_emitter_pairs_give_the_quoted_figures():
     # mbpo_jax/xla_cpu.py, DEVELOPING.md and RESULTS.md quote these (session AT, this CPU): two
     # pairs, fusion emitters first in the first and last in the second
