@@ -1063,6 +1063,8 @@ def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
     assert ratios("e50_bf16_s8", "e50_f32_s1") == [1.83, 2.01, 2.30]
     assert ratios("e50_bf16_s1", "e50_f32_s1") == [0.88, 1.01, 0.90]
     assert ratios("e50_bf16_s8", "e50_f32_s8") == [0.94, 0.89, 0.86]
+    assert ratios("e50_bf16_s8_b", "e50_f32_s8") == [0.93, 0.91, 0.83]
+    assert ratios("e50_bf16_s1_b", "e50_f32_s1") == [0.87, 0.93, 0.96]
 
     def total(*names):
         return sum(sum(rows[n]["epoch_s_all"]) for n in names)
