@@ -964,29 +964,35 @@ def test_committed_cpu_mujoco_42_pairs_give_the_quoted_figures():
         )
 
 
-def test_committed_h100_mujoco_42_runs_give_the_quoted_figures():
-    # RESULTS.md (session BA) and pyproject.toml's bound quote these: Hopper at batch 200 with
-    # `solver 4:1` under each release on one H100, in the order 4.1, 4.2, 4.1, 4.2
-    runs = ROOT / "benchmarks" / "runs" / "h100_profiles_session_ba"
+@pytest.mark.parametrize(
+    "session, suffix, batch, physics, rates, means",
+    [
+        # session BA: `hopper-vec50`'s physics at its batch (4 seeds x 50 envs)
+        ("ba", "", 200, "solver 4:1", ([18404, 17764], [18111, 18213]), (18084, 18162)),
+        # session BB: `hopper-vec`'s (4 seeds x 10 envs)
+        ("bb", "_fast", 40, "fast", ([3234, 3259], [3235, 3287]), (3247, 3261)),
+    ],
+)
+def test_committed_h100_mujoco_42_runs_give_the_quoted_figures(
+    session, suffix, batch, physics, rates, means
+):
+    # RESULTS.md (sessions BA and BB) and pyproject.toml's bound quote these: Hopper under
+    # each release on one H100, in the order 4.1, 4.2, 4.1, 4.2
+    runs = ROOT / "benchmarks" / "runs" / f"h100_profiles_session_{session}"
     assert "H100" in (runs / "gpu.txt").read_text()
     rate = {}
     for n, v in ((1, 41), (2, 42), (3, 41), (4, 42)):
-        data = json.loads((runs / f"run{n}_mujoco{v}.json").read_text())
+        data = json.loads((runs / f"run{n}_mujoco{v}{suffix}.json").read_text())
         version = f"{v // 10}.{v % 10}.0"
         assert (
             data["meta"]["versions"]["mujoco"] == data["meta"]["versions"]["mujoco-mjx"] == version
         )
         (row,) = data["rows"]
-        assert (row["batch"], row["physics"], row["newton_loop"]) == (200, "solver 4:1", "while")
+        assert (row["batch"], row["physics"], row["newton_loop"]) == (batch, physics, "while")
         rate.setdefault(v, []).append(row["steps_per_s"])
-    assert [round(r) for r in rate[41]] == [18404, 17764]
-    assert [round(r) for r in rate[42]] == [18111, 18213]
+    assert ([round(r) for r in rate[41]], [round(r) for r in rate[42]]) == rates
     mean = {v: sum(r) / len(r) for v, r in rate.items()}
-    assert (round(mean[41]), round(mean[42]), round(mean[42] / mean[41], 3)) == (
-        18084,
-        18162,
-        1.004,
-    )
+    assert (round(mean[41]), round(mean[42]), round(mean[42] / mean[41], 3)) == (*means, 1.004)
 
 
 PROFILES_BB = ROOT / "benchmarks" / "runs" / "h100_profiles_session_bb"
@@ -1115,29 +1121,6 @@ def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
     assert [round(r["fixed_s"], 2) for r in first["rows"]] == [2.38, 4.01, 2.71, 4.85]
     assert [round(v, 3) for v in first["ms_per_fit_step"].values()] == [0.195, 0.16, 0.474, 0.662]
     assert round(first["mean_abs_residual_s"], 3) == 0.072
-
-
-def test_committed_h100_mujoco_42_fast_runs_give_the_quoted_figures():
-    # RESULTS.md (session BB) quotes these: Hopper at batch 40 with `fast` (4:8) under each
-    # release on one H100, in the order 4.1, 4.2, 4.1, 4.2
-    rate = {}
-    for n, v in ((1, 41), (2, 42), (3, 41), (4, 42)):
-        data = json.loads((PROFILES_BB / f"run{n}_mujoco{v}_fast.json").read_text())
-        version = f"{v // 10}.{v % 10}.0"
-        assert (
-            data["meta"]["versions"]["mujoco"] == data["meta"]["versions"]["mujoco-mjx"] == version
-        )
-        (row,) = data["rows"]
-        assert (row["batch"], row["physics"], row["newton_loop"]) == (40, "fast", "while")
-        rate.setdefault(v, []).append(row["steps_per_s"])
-    assert [round(r) for r in rate[41]] == [3234, 3259]
-    assert [round(r) for r in rate[42]] == [3235, 3287]
-    mean = {v: sum(r) / len(r) for v, r in rate.items()}
-    assert (round(mean[41]), round(mean[42]), round(mean[42] / mean[41], 3)) == (
-        3247,
-        3261,
-        1.004,
-    )
 
 
 def test_committed_cpu_emitter_pairs_give_the_quoted_figures():
