@@ -182,7 +182,7 @@ def test_committed_4_seed_50_env_proof_run_gives_the_quoted_figures(capsys):
     ratio = sum(r["time/epoch"] for r in records) / sum(r["time/epoch"] for r in one)
     assert round(ratio, 2) == 1.86
     # the first 50 epochs alone ("Still to run" compares an 8-seed run's with them)
-    first = [sum(r["time/epoch"] for r in run[:50]) for run in (records, one)]
+    first = [sum(r["time/epoch"] for r in recs[:50]) for recs in (records, one)]
     assert [r["epoch"] for r in one[:50]] == list(range(1, 51))
     assert ([round(t, 1) for t in first], round(first[0] / first[1], 2)) == ([255.0, 155.2], 1.64)
 
