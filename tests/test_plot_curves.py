@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 import pytest
+from scipy.stats import mannwhitneyu
 
 from mbpo_jax.config import MBPOConfig, override, preset
 from scripts import plot_curves
@@ -185,6 +186,122 @@ def test_committed_4_seed_50_env_proof_run_gives_the_quoted_figures(capsys):
     first = [sum(r["time/epoch"] for r in recs[:50]) for recs in (records, one)]
     assert [r["epoch"] for r in one[:50]] == list(range(1, 51))
     assert ([round(t, 1) for t in first], round(first[0] / first[1], 2)) == ([255.0, 155.2], 1.64)
+
+
+BF16_4_SEED_RUN = "benchmarks/runs/hopper_vec50_4seeds_bf16_125k_h100_session_bc"
+EIGHT_SEED_RUN = "benchmarks/runs/hopper_vec50_8seeds_50k_h100_session_bc"
+BFLOAT16 = ["sac.matmul_dtype=bfloat16", "ensemble.matmul_dtype=bfloat16"]
+# session BC's two `hopper-vec50` runs: the overrides, seeds, the log's compile and last line,
+# the peak memory, the per-seed evaluation rows, then the timing and fit-cost rows
+SESSION_BC_RUNS = {
+    BF16_4_SEED_RUN: (
+        ["eval_every=25", "eval_episodes=10", *BFLOAT16, "ensemble.flat_adam=false"],
+        4,
+        "compiled the epoch and the evaluation in 130.6s",
+        "mbpo-train: done in 920.4s",
+        3.04,
+        [
+            "| r | 25000 | 310.0, 379.9, 176.6, 341.4 | 302.0 +- 76.5 |",
+            "| r | 50000 | 2623.7, 2719.8, 352.6, 2328.7 | 2006.2 +- 965.5 |",
+            "| r | 75000 | 3035.1, 1866.8, 593.5, 1160.7 | 1664.0 +- 911.1 | 906, 566, 220, 360 |",
+            "| r | 100000 | 3351.5, 3458.3, 2859.2, 3188.8 | 3214.5 +- 226.4 |",
+            "| r | 125000 | 3520.1, 3523.1, 3243.5, 3208.9 | 3373.9 +- 148.2 |",
+            "| r | 125 | 125000 | 130.6 | 749.8 | 33.6 | 914.0 | 3.83 (19.7) | 7.87 (9.0) |",
+            "| r | 120 | 3.44 | 0.235 | 32.6 | 7.89 | 4.21 | 0.18 |",
+        ],
+    ),
+    EIGHT_SEED_RUN: (
+        ["eval_every=25", "eval_episodes=10", "total_steps=50000"],
+        8,
+        "compiled the epoch and the evaluation in 114.6s",
+        "mbpo-train: done in 523.9s",
+        6.6,
+        [
+            "| r | 50000 | 2117.2, 1922.1, 288.9, 2793.0, 84.3, 1295.2, 1156.1, 2453.4 "
+            "| 1513.8 +- 919.9 |",
+            "| r | 50 | 50000 | 114.6 | 382.0 | 16.0 | 512.7 | 4.80 (37.1) | 9.99 (11.2) |",
+            "| r | 45 | 4.73 | 0.597 | 153.5 | 10.07 | 5.04 | 0.29 |",
+        ],
+    ),
+}
+
+
+@pytest.mark.parametrize("path", sorted(SESSION_BC_RUNS))
+def test_committed_multi_seed_runs_of_session_bc_give_the_quoted_figures(path, capsys):
+    """RESULTS.md (session BC) quotes these runs; recompute their figures from the raw records."""
+    overrides, seeds, compiled, done, peak, rows = SESSION_BC_RUNS[path]
+    run, config = _committed_run(path)
+    assert config["run"]["seeds"] == list(range(seeds))
+    quoted = override(preset("hopper-vec50"), overrides)
+    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    with open(os.path.join(run, "gpu.txt")) as f:
+        assert "H100" in f.read()
+    with open(os.path.join(run, "hopper_train.log")) as f:
+        log = f.read()
+    assert compiled in log and done in log
+    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+    assert [r["epoch"] for r in records] == list(range(1, quoted.total_steps // 1000 + 1))
+    assert {round(r["memory/peak_gib"], 2) for r in records} == {peak}
+    args = [run, "--summary", "--evals", "--timing", "--fit-cost", "--labels", "r"]
+    assert plot_curves.main(args) == 0
+    out = capsys.readouterr().out
+    assert all(row in out for row in rows)
+
+
+def _epoch_times(path: str) -> np.ndarray:
+    """time/epoch of each epoch of a committed run, in seconds."""
+    records = plot_curves.read_records(os.path.join(_committed_run(path)[0], "metrics.jsonl"))
+    return np.asarray([r["time/epoch"] for r in records])
+
+
+def _epoch_seconds(path: str, epochs: int | None = None) -> float:
+    return float(_epoch_times(path)[:epochs].sum())
+
+
+def _returns_at(paths: list[str], env_steps: int) -> list[float]:
+    """Every seed's evaluation return at env_steps, over the runs in paths."""
+    out = []
+    for path in paths:
+        records = plot_curves.read_records(os.path.join(_committed_run(path)[0], "metrics.jsonl"))
+        out += next(r["eval/return_mean"] for r in records if r["env_steps"] == env_steps)
+    return out
+
+
+def test_session_bc_runs_against_their_float32_and_one_seed_counterparts():
+    """RESULTS.md's session BC figures that compare runs: bfloat16 against float32 epochs and
+    returns, 8 seeds' first 50 epochs against one seed's and four seeds'."""
+    az = "benchmarks/runs/hopper_vec50_4seeds_125k_h100_session_az"
+    assert round(_epoch_seconds(BF16_4_SEED_RUN) / _epoch_seconds(az), 2) == 0.81
+    first_50 = [_epoch_seconds(p, 50) for p in (EIGHT_SEED_RUN, FLOAT32_50_ENV_RUN, az)]
+    assert [round(t, 1) for t in first_50] == [382.0, 155.2, 255.0]
+    assert (round(first_50[0] / first_50[1], 2), round(first_50[0] / first_50[2], 2)) == (
+        2.46,
+        1.50,
+    )
+    # the 8-seed epochs over the 1-seed ones by stretches of the run, and the bfloat16 4-seed
+    # epochs over the float32 ones by quarters of 25 epochs
+    eight, one = (_epoch_times(p)[:50] for p in (EIGHT_SEED_RUN, FLOAT32_50_ENV_RUN))
+    stretches = [(0, 5), (5, 15), (15, 25), (25, 35), (35, 50)]
+    got = [round(float(eight[a:b].sum() / one[a:b].sum()), 2) for a, b in stretches]
+    assert got == [1.10, 2.42, 2.36, 2.31, 2.67]
+    learning = eight[5:] / one[5:]
+    assert [round(float(f(learning)), 2) for f in (np.min, np.median, np.max)] == [1.79, 2.44, 3.45]
+    bf16, f32 = _epoch_times(BF16_4_SEED_RUN), _epoch_times(az)
+    quarters = [bf16[i : i + 25].sum() / f32[i : i + 25].sum() for i in range(0, 125, 25)]
+    assert [round(float(q), 2) for q in quarters] == [0.88, 0.81, 0.82, 0.81, 0.77]
+    # five seeds a side: session AZ's four and AF's one (float32) against BC's four and BA's one
+    pvalues = {}
+    for n in (25_000, 50_000, 75_000, 100_000, 125_000):
+        f32 = _returns_at([az, FLOAT32_50_ENV_RUN], n)
+        bf16 = _returns_at([BF16_4_SEED_RUN, BFLOAT16_RUN], n)
+        assert len(f32) == len(bf16) == 5
+        pvalues[n] = round(float(mannwhitneyu(f32, bf16, alternative="two-sided").pvalue), 3)
+        if n == 75_000:
+            assert (round(float(np.mean(f32)), 1), round(float(np.mean(bf16)), 1)) == (
+                3251.8,
+                1846.1,
+            )
+    assert pvalues == {25_000: 0.548, 50_000: 0.222, 75_000: 0.016, 100_000: 0.421, 125_000: 0.69}
 
 
 def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
