@@ -1149,3 +1149,35 @@ def test_committed_cpu_emitter_pairs_give_the_quoted_figures():
         "off2": [(8.6, 37.8, 0.34), (12.4, 46.8, 0.09)],
         "on2": [(13.1, 45.7, 17.24), (21.6, 65.8, 0.11)],
     }
+
+
+def _still_to_run_commands() -> list[str]:
+    """The `gpu_run.sh train_bg` commands of RESULTS.md's "Still to run on the card" list, each
+    a code span that the Markdown may wrap over several lines."""
+    import re
+
+    text = (ROOT / "benchmarks" / "RESULTS.md").read_text()
+    section = text.split("## Still to run on the card", 1)[1].split("\n## ", 1)[0]
+    listed = section.split("In this order", 1)[1].split("Done since the list", 1)[0]
+    spans = [" ".join(s.split()) for s in re.findall(r"`([^`]*)`", listed)]
+    return [s for s in spans if "gpu_run.sh train_bg" in s]
+
+
+def test_still_to_run_train_commands_resolve_to_valid_configs():
+    """Each run the list asks of the card parses as `mbpo-train` arguments into a valid config
+    with the physics its guard expects, and follows the run for less than a call's 600 s, so a
+    typo cannot cost a device call."""
+    import shlex
+
+    from scripts import train
+
+    commands = _still_to_run_commands()
+    assert len(commands) == 2, commands
+    for command in commands:
+        words = shlex.split(command)
+        env = dict(w.split("=", 1) for w in words[: words.index("bash")])
+        seconds, *args = words[words.index("train_bg") + 1 :]
+        assert int(seconds) <= 570, command
+        config, _, seeds, _ = train._resolve_config(train.build_parser().parse_args(args))
+        assert config.physics == env["EXPECT_PHYSICS"], command
+        assert seeds == [4, 5, 6, 7], command

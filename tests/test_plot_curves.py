@@ -272,6 +272,7 @@ def test_session_bc_runs_against_their_float32_and_one_seed_counterparts():
     returns, 8 seeds' first 50 epochs against one seed's and four seeds'."""
     az = "benchmarks/runs/hopper_vec50_4seeds_125k_h100_session_az"
     assert round(_epoch_seconds(BF16_4_SEED_RUN) / _epoch_seconds(az), 2) == 0.81
+    assert round(_epoch_seconds(BF16_4_SEED_RUN) / _epoch_seconds(BFLOAT16_RUN), 2) == 1.72
     first_50 = [_epoch_seconds(p, 50) for p in (EIGHT_SEED_RUN, FLOAT32_50_ENV_RUN, az)]
     assert [round(t, 1) for t in first_50] == [382.0, 155.2, 255.0]
     assert (round(first_50[0] / first_50[1], 2), round(first_50[0] / first_50[2], 2)) == (
@@ -295,8 +296,11 @@ def test_session_bc_runs_against_their_float32_and_one_seed_counterparts():
         f32 = _returns_at([az, FLOAT32_50_ENV_RUN], n)
         bf16 = _returns_at([BF16_4_SEED_RUN, BFLOAT16_RUN], n)
         assert len(f32) == len(bf16) == 5
-        pvalues[n] = round(float(mannwhitneyu(f32, bf16, alternative="two-sided").pvalue), 3)
+        test = mannwhitneyu(f32, bf16, alternative="two-sided")
+        pvalues[n] = round(float(test.pvalue), 3)
         if n == 75_000:
+            # float32 ahead in 24 of the 25 pairs of seeds
+            assert float(test.statistic) == 24.0
             assert (round(float(np.mean(f32)), 1), round(float(np.mean(bf16)), 1)) == (
                 3251.8,
                 1846.1,
