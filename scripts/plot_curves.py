@@ -9,6 +9,7 @@ standard deviation across seeds. Records without an evaluation are skipped.
     python -m scripts.plot_curves runs/hopper --summary --timing   # and where the time went
     python -m scripts.plot_curves runs/hopper --summary --evals    # and every evaluation
     python -m scripts.plot_curves runs/hopper --summary --fit-cost # what the fits cost
+    python -m scripts.plot_curves runs/hopper --summary --metric model/train_loss
 
 `--timing` adds a wall-clock table per run from the records' `time/*` fields: compile, the
 epochs, the evaluations, their total, the mean epoch in the first and last quarter of the
@@ -20,6 +21,11 @@ steps, rollout length]). An epoch's minibatch steps are its fits x the slowest s
 fit epochs x ceil(num_train / batch_size), with `batch_size` from the run's config.json: the
 seed-vmapped fit runs every seed until the last has stopped, and the per-fit epoch counts
 are not recorded, so the slowest seed's mean stands in for each fit's slowest seed.
+
+`--metric KEY` (repeatable) adds a row per run and key: the mean of a logged per-seed metric
+(`model/train_loss`, `rollout/terminated`, ...) over the seeds and over each quarter of the
+epochs that logged it, so two runs' training diagnostics compare at a glance. Null entries
+(a seed's epoch without a fit, say) are left out of the means.
 """
 
 from __future__ import annotations
@@ -191,6 +197,24 @@ def fit_cost(label: str, records: list[dict], batch_size: int) -> str:
     )
 
 
+def metric_quarters(label: str, records: list[dict], key: str) -> str:
+    """One Markdown row: `key`'s mean over seeds and epochs in each quarter of the epochs that
+    logged it (see `--metric`).
+
+    Raises:
+        ValueError: fewer than four records carry a value of `key`.
+    """
+    values = []
+    for r in records:
+        seeds = [v for v in np.atleast_1d(r.get(key, [])).tolist() if v is not None]
+        if seeds:
+            values.append(np.mean(seeds))
+    if len(values) < 4:
+        raise ValueError(f"{label}: {len(values)} records with {key}, need 4")
+    means = [float(np.mean(q)) for q in np.array_split(np.asarray(values, float), 4)]
+    return f"| {label} | {key} | {len(values)} | " + " | ".join(f"{m:.4g}" for m in means) + " |"
+
+
 def run_batch_size(path: str) -> int:
     """The ensemble's minibatch size from the config.json beside a run's metrics.jsonl.
 
@@ -221,6 +245,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--evals", action="store_true", help="add every evaluation, seed by seed")
     p.add_argument(
         "--fit-cost", action="store_true", help="add the least-squares split of epoch time"
+    )
+    p.add_argument(
+        "--metric",
+        action="append",
+        default=[],
+        metavar="KEY",
+        help="add a logged metric's quarter means, e.g. model/train_loss (repeatable)",
     )
     args = p.parse_args(argv)
     labels = args.labels or args.runs
@@ -259,6 +290,16 @@ def main(argv: list[str] | None = None) -> int:
             lambda label, run: fit_cost(label, read_records(run), run_batch_size(run)),
         ),
     ]
+    if args.metric:
+        tables.append(
+            (
+                True,
+                "run | metric | epochs | first quarter | second | third | last quarter",
+                lambda label, run: "\n".join(
+                    metric_quarters(label, read_records(run), key) for key in args.metric
+                ),
+            )
+        )
     for wanted, header, row in tables:
         if not wanted:
             continue

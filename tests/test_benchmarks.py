@@ -1181,3 +1181,60 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         config, _, seeds, _ = train._resolve_config(train.build_parser().parse_args(args))
         assert config.physics == env["EXPECT_PHYSICS"], command
         assert seeds == [4, 5, 6, 7], command
+
+
+def test_precision_fit_collects_the_environments_transitions():
+    bench = _load("precision_fit")
+    from envs.toy import PointMass
+
+    data = bench.collect(jax.random.PRNGKey(0), 10, 4, PointMass(dim=2))
+    assert data.obs.shape == data.next_obs.shape == data.action.shape == (10, 2)
+    assert data.reward.shape == data.terminal.shape == (10,)
+    obs, action, next_obs = (np.asarray(x) for x in (data.obs, data.action, data.next_obs))
+    # the point mass moves by 0.1 x the action and pays -|x'|_1; rows 4-7 continue rows 0-3
+    np.testing.assert_allclose(next_obs, obs + 0.1 * action, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(data.reward), -np.abs(next_obs).sum(-1), atol=1e-6)
+    np.testing.assert_array_equal(obs[4:8], next_obs[:4])
+    assert np.abs(action).max() <= 1.0 and not np.asarray(data.terminal).any()
+
+
+def test_precision_fit_scores_the_elites_in_normalised_target_space(tmp_path):
+    bench = _load("precision_fit")
+    from mbpo_jax.config import override
+    from mbpo_jax.dynamics import DynamicsEnsemble
+
+    out = tmp_path / "pf.json"
+    args = ["--preset", "point_mass", "--rows", "300", "--test-rows", "50", "--num-envs", "10"]
+    assert bench.main([*args, "--max-epochs", "2", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["matmul"] for r in rows] == ["float32", "bfloat16"]
+    for r in rows:
+        # one position delta and the reward; every member trained the capped 2 epochs
+        assert len(r["test_mse_per_output"]) == len(r["test_logvar_per_output"]) == 2
+        assert r["epochs"] == 2 and np.isfinite(r["train_loss"])
+        assert r["test_mse"] == pytest.approx(np.mean(r["test_mse_per_output"]))
+    # per_output against numpy, on a fitted ensemble
+    from envs.toy import PointMass
+
+    config = override(preset("point_mass"), ["ensemble.max_epochs=2"]).ensemble
+    model = DynamicsEnsemble(config, 1, 1)
+    data = bench.collect(jax.random.PRNGKey(1), 200, 10, PointMass())
+    test = bench.collect(jax.random.PRNGKey(2), 30, 10, PointMass())
+    from mbpo_jax import replay
+
+    buffer = replay.insert(replay.init(jax.tree.map(lambda x: x[0], data), 200), data)
+    state, _ = model.fit(model.init(jax.random.PRNGKey(3)), buffer, jax.random.PRNGKey(4))
+    # swap the fit's worst elite for the member it left out, so "the elites" is a set the fit
+    # did not pick
+    left_out = sorted(set(range(config.num_members)) - set(np.asarray(state.elites).tolist()))
+    state = state.replace(elites=state.elites.at[-1].set(left_out[0]))
+    mse, logvar = bench.per_output(model, state, test)
+    mean, raw_logvar = (np.asarray(x) for x in model.predict(state, test.obs, test.action))
+    mu, sd = np.asarray(state.target_stats.mean), np.asarray(state.target_stats.std)
+    target = np.concatenate(
+        [np.asarray(test.next_obs - test.obs), np.asarray(test.reward)[:, None]], axis=-1
+    )
+    elites = np.asarray(state.elites)
+    want_mse = (((mean[elites] - mu) / sd - (target - mu) / sd) ** 2).mean(axis=(0, 1))
+    np.testing.assert_allclose(mse, want_mse, rtol=1e-5)
+    np.testing.assert_allclose(logvar, (raw_logvar[elites] - 2 * np.log(sd)).mean((0, 1)), 1e-5)

@@ -102,6 +102,23 @@ def test_timing_sums_the_run_and_its_quarters(tmp_path, capsys):
     assert "no records with time/epoch" in capsys.readouterr().err
 
 
+def test_metric_quarters_average_seeds_then_epochs_and_skip_nulls(tmp_path, capsys):
+    records = [{"epoch": 1, "model/train_loss": [None, None]}]  # exploration: no fit
+    records += [{"epoch": e, "model/train_loss": [float(e), 3.0 * e]} for e in range(2, 10)]
+    records[4]["model/train_loss"] = [None, 11.0]  # epoch 5: one seed's value missing
+    records.append({"epoch": 10})  # no value at all
+    _write(tmp_path / "metrics.jsonl", [*records, {"env_steps": 1, "eval/return_mean": [0.0]}])
+    # epochs 2-9 give seed means 2e but 11 for epoch 5; quarters of 8 values: (4, 6), (8, 11),
+    # (12, 14), (16, 18)
+    row = plot_curves.metric_quarters("run", records, "model/train_loss")
+    assert row == "| run | model/train_loss | 8 | 5 | 9.5 | 13 | 17 |"
+    args = [str(tmp_path), "--labels", "run", "--summary", "--metric", "model/train_loss"]
+    assert plot_curves.main([*args, "--metric", "model/train_loss"]) == 0
+    assert capsys.readouterr().out.count(row) == 2
+    assert plot_curves.main([*args, "--metric", "sac/alpha"]) == 2
+    assert "0 records with sac/alpha, need 4" in capsys.readouterr().err
+
+
 PROOF_RUN = "benchmarks/runs/hopper_vec_4seeds_125k_session_s"
 # one seed of `hopper-vec50` to 125k on an H100: float32 (session AF), bfloat16 (session BA)
 FLOAT32_50_ENV_RUN = "benchmarks/runs/hopper_vec_1seed_50envs_ls41_125k_h100_session_af"
@@ -306,6 +323,35 @@ def test_session_bc_runs_against_their_float32_and_one_seed_counterparts():
                 1846.1,
             )
     assert pvalues == {25_000: 0.548, 50_000: 0.222, 75_000: 0.016, 100_000: 0.421, 125_000: 0.69}
+    # the training diagnostics RESULTS.md compares: the ensemble's training loss, its holdout
+    # error and the share of model rollouts that terminate, by quarters of the learning epochs
+    rows = {
+        az: [
+            "-6.15 | -6.909 | -7.514 | -7.91",
+            "0.0177 | 0.007869 | 0.003653 | 0.00212",
+            "0.01415 | 0.01474 | 0.0177 | 0.0179",
+        ],
+        BF16_4_SEED_RUN: [
+            "-6.083 | -6.92 | -7.422 | -7.697",
+            "0.0192 | 0.006929 | 0.003397 | 0.002105",
+            "0.01458 | 0.01479 | 0.01917 | 0.0217",
+        ],
+        FLOAT32_50_ENV_RUN: [
+            "-6.258 | -7.1 | -7.634 | -8.02",
+            "0.01681 | 0.006714 | 0.003166 | 0.00175",
+            "0.0135 | 0.0124 | 0.01304 | 0.0131",
+        ],
+        BFLOAT16_RUN: [
+            "-6.106 | -6.857 | -7.351 | -7.666",
+            "0.01681 | 0.007751 | 0.003538 | 0.002043",
+            "0.01348 | 0.01602 | 0.02062 | 0.022",
+        ],
+    }
+    keys = ["model/train_loss", "model/holdout_mse", "rollout/terminated"]
+    for path, quarters in rows.items():
+        records = plot_curves.read_records(os.path.join(_committed_run(path)[0], "metrics.jsonl"))
+        for key, want in zip(keys, quarters, strict=True):
+            assert plot_curves.metric_quarters("r", records, key) == f"| r | {key} | 120 | {want} |"
 
 
 def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
