@@ -1238,3 +1238,47 @@ def test_precision_fit_scores_the_elites_in_normalised_target_space(tmp_path):
     want_mse = (((mean[elites] - mu) / sd - (target - mu) / sd) ** 2).mean(axis=(0, 1))
     np.testing.assert_allclose(mse, want_mse, rtol=1e-5)
     np.testing.assert_allclose(logvar, (raw_logvar[elites] - 2 * np.log(sd)).mean((0, 1)), 1e-5)
+
+
+# session BC's CPU probe, `precision_fit.py --rows R --seed S`: (float32, bfloat16) epochs, the
+# bfloat16 training loss minus float32's, the unseen MSE's ratio, and of the 12 outputs how
+# many have a higher MSE and a higher mean log-variance in bfloat16
+PRECISION_FITS = {
+    "20k_seed0": ((92, 84), 0.063, 1.020, 8, 10),
+    "20k_seed1": ((82, 94), -0.003, 0.984, 1, 4),
+    "20k_seed2": ((90, 84), 0.005, 0.994, 6, 4),
+    "100k_seed0": ((83, 73), 0.148, 1.326, 11, 12),
+    "100k_seed1": ((67, 82), -0.015, 0.615, 0, 0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PRECISION_FITS))
+def test_committed_precision_fits_give_the_quoted_figures(name):
+    """RESULTS.md (session BC, "What bfloat16 does to the fit") quotes these CPU probes."""
+    epochs, dloss, ratio, worse, higher = PRECISION_FITS[name]
+    payload = json.loads(
+        (ROOT / "benchmarks/runs/cpu_session_bc" / f"precision_fit_{name}.json").read_text()
+    )
+    rows_arg, seed = name.split("_seed")
+    assert payload["meta"]["args"]["rows"] == int(rows_arg[:-1]) * 1000
+    assert payload["meta"]["args"]["seed"] == int(seed)
+    assert payload["meta"]["args"]["preset"] == "hopper-vec50"
+    f32, bf16 = payload["rows"]
+    assert (f32["matmul"], bf16["matmul"]) == ("float32", "bfloat16")
+    assert (f32["epochs"], bf16["epochs"]) == epochs
+    assert round(bf16["train_loss"] - f32["train_loss"], 3) == dloss
+    assert round(bf16["test_mse"] / f32["test_mse"], 3) == ratio
+    mse = [np.asarray(r["test_mse_per_output"]) for r in (f32, bf16)]
+    logvar = [np.asarray(r["test_logvar_per_output"]) for r in (f32, bf16)]
+    assert (int((mse[1] > mse[0]).sum()), int((logvar[1] > logvar[0]).sum())) == (worse, higher)
+
+
+def test_committed_precision_fits_mostly_favour_the_longer_fit():
+    """RESULTS.md: in four of the five pairs the fit with more epochs has the lower unseen MSE."""
+    longer_wins = 0
+    for name in PRECISION_FITS:
+        path = ROOT / "benchmarks/runs/cpu_session_bc" / f"precision_fit_{name}.json"
+        f32, bf16 = json.loads(path.read_text())["rows"]
+        longer, shorter = sorted((f32, bf16), key=lambda r: -r["epochs"])
+        longer_wins += longer["test_mse"] < shorter["test_mse"]
+    assert (len(PRECISION_FITS), longer_wins) == (5, 4)
