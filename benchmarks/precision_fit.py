@@ -47,7 +47,8 @@ def collect(key: jax.Array, rows: int, num_envs: int, env: Env) -> Transition:
     env = envs.wrap_for_training(env)
     steps = -(-rows // num_envs)
     reset_key, act_key = jax.random.split(key)
-    state = env.reset(jax.random.split(reset_key, num_envs))
+    # jitted: an MJX reset run op by op costs tens of seconds on a CPU
+    state = jax.jit(env.reset)(jax.random.split(reset_key, num_envs))
 
     def step(state, k):
         action = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
