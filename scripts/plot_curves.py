@@ -289,17 +289,14 @@ def main(argv: list[str] | None = None) -> int:
             "| last quarter s/epoch | of it fits s | mean abs residual s",
             lambda label, run: fit_cost(label, read_records(run), run_batch_size(run)),
         ),
+        (
+            bool(args.metric),
+            "run | metric | epochs | first quarter | second | third | last quarter",
+            lambda label, run: "\n".join(
+                metric_quarters(label, read_records(run), key) for key in args.metric
+            ),
+        ),
     ]
-    if args.metric:
-        tables.append(
-            (
-                True,
-                "run | metric | epochs | first quarter | second | third | last quarter",
-                lambda label, run: "\n".join(
-                    metric_quarters(label, read_records(run), key) for key in args.metric
-                ),
-            )
-        )
     for wanted, header, row in tables:
         if not wanted:
             continue
