@@ -77,7 +77,12 @@ def per_output(model: DynamicsEnsemble, state, test: Transition) -> tuple[np.nda
     return np.asarray(err.mean(axis=(0, 1))), np.asarray(norm_logvar.mean(axis=(0, 1)))
 
 
-def fit_once(config: EnsembleConfig, data: Transition, test: Transition, key) -> dict:
+def fit(config: EnsembleConfig, data: Transition, key: jax.Array):
+    """The ensemble of `config` fitted on all of `data` from `key`, as MBPO fits D_env.
+
+    Returns:
+        (model, fitted state, the fit's metrics, seconds with the compile).
+    """
     model = DynamicsEnsemble(config, data.obs.shape[-1], data.action.shape[-1])
     example = jax.tree.map(lambda x: x[0], data)
     buffer = replay.insert(replay.init(example, data.obs.shape[0]), data)
@@ -85,7 +90,11 @@ def fit_once(config: EnsembleConfig, data: Transition, test: Transition, key) ->
     state = model.init(init_key)
     t0 = time.perf_counter()
     state, metrics = jax.block_until_ready(jax.jit(model.fit)(state, buffer, fit_key))
-    fit_s = time.perf_counter() - t0
+    return model, state, metrics, time.perf_counter() - t0
+
+
+def fit_once(config: EnsembleConfig, data: Transition, test: Transition, key) -> dict:
+    model, state, metrics, fit_s = fit(config, data, key)
     mse, logvar = per_output(model, state, test)
     return {
         "matmul": config.matmul_dtype,

@@ -1200,8 +1200,8 @@ def test_precision_fit_collects_the_environments_transitions():
 
 def test_precision_fit_scores_the_elites_in_normalised_target_space(tmp_path):
     bench = _load("precision_fit")
+    from envs.toy import PointMass
     from mbpo_jax.config import override
-    from mbpo_jax.dynamics import DynamicsEnsemble
 
     out = tmp_path / "pf.json"
     args = ["--preset", "point_mass", "--rows", "300", "--test-rows", "50", "--num-envs", "10"]
@@ -1214,16 +1214,11 @@ def test_precision_fit_scores_the_elites_in_normalised_target_space(tmp_path):
         assert r["epochs"] == 2 and np.isfinite(r["train_loss"])
         assert r["test_mse"] == pytest.approx(np.mean(r["test_mse_per_output"]))
     # per_output against numpy, on a fitted ensemble
-    from envs.toy import PointMass
-
     config = override(preset("point_mass"), ["ensemble.max_epochs=2"]).ensemble
-    model = DynamicsEnsemble(config, 1, 1)
     data = bench.collect(jax.random.PRNGKey(1), 200, 10, PointMass())
     test = bench.collect(jax.random.PRNGKey(2), 30, 10, PointMass())
-    from mbpo_jax import replay
-
-    buffer = replay.insert(replay.init(jax.tree.map(lambda x: x[0], data), 200), data)
-    state, _ = model.fit(model.init(jax.random.PRNGKey(3)), buffer, jax.random.PRNGKey(4))
+    model, state, metrics, _ = bench.fit(config, data, jax.random.PRNGKey(3))
+    assert int(metrics["epochs"]) == 2
     # swap the fit's worst elite for the member it left out, so "the elites" is a set the fit
     # did not pick
     left_out = sorted(set(range(config.num_members)) - set(np.asarray(state.elites).tolist()))

@@ -195,12 +195,13 @@ def test_committed_4_seed_50_env_proof_run_gives_the_quoted_figures(capsys):
     assert "| r | 125 | 125000 | 126.7 | 925.4 | 32.9 | 1085.0 | 4.38 (19.8) | 10.17 (8.8) |" in out
     assert "| r | 120 | 3.73 | 0.327 | 77.2 | 10.24 | 5.80 | 0.22 |" in out
     # its epochs against those of session AF's one seed of the same preset
-    one_seed, _ = _committed_run(FLOAT32_50_ENV_RUN)
-    one = plot_curves.read_records(os.path.join(one_seed, "metrics.jsonl"))
-    ratio = sum(r["time/epoch"] for r in records) / sum(r["time/epoch"] for r in one)
-    assert round(ratio, 2) == 1.86
-    # the first 50 epochs alone ("Still to run" compares an 8-seed run's with them)
-    first = [sum(r["time/epoch"] for r in recs[:50]) for recs in (records, one)]
+    az = "benchmarks/runs/hopper_vec50_4seeds_125k_h100_session_az"
+    assert round(_epoch_seconds(az) / _epoch_seconds(FLOAT32_50_ENV_RUN), 2) == 1.86
+    # the first 50 epochs alone (session BC compares an 8-seed run's with them)
+    first = [_epoch_seconds(p, 50) for p in (az, FLOAT32_50_ENV_RUN)]
+    one = plot_curves.read_records(
+        os.path.join(_committed_run(FLOAT32_50_ENV_RUN)[0], "metrics.jsonl")
+    )
     assert [r["epoch"] for r in one[:50]] == list(range(1, 51))
     assert ([round(t, 1) for t in first], round(first[0] / first[1], 2)) == ([255.0, 155.2], 1.64)
 
