@@ -121,7 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.rows < 100 or args.test_rows < 1:
         p.error("--rows must be at least 100 and --test-rows at least 1")
-    base = preset(args.preset)
+    try:
+        base = preset(args.preset)
+    except ValueError as e:  # an unknown name: one line naming the valid ones
+        p.error(str(e))
     key = jax.random.PRNGKey(args.seed)
     data_key, test_key, fit_key = jax.random.split(key, 3)
     t0 = time.perf_counter()

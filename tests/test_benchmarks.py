@@ -1198,7 +1198,7 @@ def test_precision_fit_collects_the_environments_transitions():
     assert np.abs(action).max() <= 1.0 and not np.asarray(data.terminal).any()
 
 
-def test_precision_fit_scores_the_elites_in_normalised_target_space(tmp_path):
+def test_precision_fit_scores_the_elites_in_normalised_target_space(tmp_path, capsys):
     bench = _load("precision_fit")
     from envs.toy import PointMass
     from mbpo_jax.config import override
@@ -1208,6 +1208,13 @@ def test_precision_fit_scores_the_elites_in_normalised_target_space(tmp_path):
     assert bench.main([*args, "--max-epochs", "2", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
     assert [r["matmul"] for r in rows] == ["float32", "bfloat16"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        bench.main(["--preset", "hoper"])
+    assert "unknown preset 'hoper'; valid:" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench.main(["--rows", "10"])
+    assert "--rows must be at least 100" in capsys.readouterr().err
     for r in rows:
         # one position delta and the reward; every member trained the capped 2 epochs
         assert len(r["test_mse_per_output"]) == len(r["test_logvar_per_output"]) == 2
