@@ -17,8 +17,12 @@ if [ -z "${SKIP_WHEELS:-}" ]; then
     --target /tmp/site .whl/*.whl || exit 1
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
-OUT=${OUT:-/tmp/out}
-RES=${RES:-/tmp/res}
+# RUN_TAG=NAME: one of several background runs side by side on the card in one call; its run,
+# its results and their archive live under NAME/ in /tmp, $RES and $OUT, so that neither run's
+# files overwrite the other's
+TAG=${RUN_TAG:+/$RUN_TAG}
+OUT=${OUT:-/tmp/out}$TAG
+RES=${RES:-/tmp/res}$TAG
 export RES  # for command lines given as PART (the last case below)
 # KEEP_RES=1: a later gpu_run.sh in the same call adds to the results of an earlier one
 # (e.g. `train_bg 0 ...; KEEP_RES=1 SKIP_WHEELS=1 bash gpu_run.sh plan; ... monitor N`)
@@ -82,8 +86,9 @@ shift || true
 # of a call while the machine stays warm, so one run can span several calls.
 # RUN_DIR: where the run, its log and its exit status live (a test points it elsewhere);
 # TRAIN: the training command (a test gives one that echoes its arguments)
-RUN=${RUN_DIR:-/tmp}/hopper_run
-LOG=${RUN_DIR:-/tmp}/hopper_train.log
+RUN=${RUN_DIR:-/tmp$TAG}/hopper_run
+LOG=${RUN_DIR:-/tmp$TAG}/hopper_train.log
+mkdir -p "${RUN_DIR:-/tmp$TAG}"
 TRAIN=${TRAIN:-python3 -m scripts.train}
 monitor() {  # monitor SECONDS: follow the background run, then copy its outputs
   local until=$((SECONDS + $1)) last="" line
@@ -202,7 +207,7 @@ case "$part" in
       for _ in $(seq 60); do grep -q "^mbpo-train: " "$LOG" 2>/dev/null && break; sleep 2; done
       grep "^mbpo-train: " "$LOG"
       if ! grep -q "($EXPECT_PHYSICS physics)" "$LOG"; then
-        pkill -f "m scripts[.]train"; echo "gpu_run.sh: not $EXPECT_PHYSICS physics; stopped"; exit 3
+        pkill -f -- "--out $RUN"; echo "gpu_run.sh: not $EXPECT_PHYSICS physics; stopped"; exit 3
       fi
     fi
     monitor "$secs"

@@ -588,6 +588,46 @@ def test_gpu_run_train_bg_passes_an_argument_with_a_space_as_one_word(tmp_path):
     assert passed == ["--no-progress", "--out", str(run_dir / "hopper_run"), *args]
 
 
+def test_gpu_run_tagged_runs_side_by_side_keep_their_own_files(tmp_path):
+    # Two background runs in one call (RUN_TAG=a, RUN_TAG=b): each has its own run directory,
+    # log, results and archive, and a run stopped by its physics guard leaves the other running.
+    fake = tmp_path / "fake_train.py"
+    fake.write_text(
+        "import os, sys, time\n"
+        "out, physics, wait = sys.argv[3], sys.argv[4], float(sys.argv[5])\n"
+        "print(f'mbpo-train: hopper ({physics} physics)', flush=True)\n"
+        "time.sleep(wait)\n"
+        "os.makedirs(out, exist_ok=True)\n"
+        "open(os.path.join(out, 'metrics.jsonl'), 'w').write(physics + '\\n')\n"
+        "print('mbpo-train: done in 1.0s', flush=True)\n"
+    )
+    base = {"TRAIN": f"{sys.executable} {fake}", "POLL_EVERY": "0.2", "EXPECT_PHYSICS": "fast"}
+
+    def call(tag, *args, **env):
+        return subprocess.run(
+            ["bash", str(GPU_RUN), *args],
+            cwd=ROOT,
+            env=_gpu_env(tmp_path, RUN_TAG=tag, RUN_DIR=str(tmp_path / tag), **base, **env),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+
+    for tag in ("a", "b"):
+        (tmp_path / tag).mkdir()
+    assert call("a", "train_bg", "0", "fast", "3").returncode == 0  # started, not followed
+    stopped = call("b", "train_bg", "0", "faithful", "60")
+    assert stopped.returncode == 3 and "not fast physics; stopped" in stopped.stdout
+    done = call("a", "monitor", "60", KEEP_RES="1")
+    assert "run finished, rc 0" in done.stdout, done.stdout + done.stderr
+    assert (tmp_path / "res" / "a" / "metrics.jsonl").read_text() == "fast\n"
+    assert "done in" in (tmp_path / "res" / "a" / "hopper_train.log").read_text()
+    assert "faithful" in (tmp_path / "b" / "hopper_train.log").read_text()
+    assert not (tmp_path / "b" / "hopper_run.rc").exists()  # killed before it could finish
+    assert "metrics.jsonl" in _packed(tmp_path / "out" / "a")
+    assert not (tmp_path / "out" / "results.tgz").exists()
+
+
 PROFILES_V = ROOT / "benchmarks" / "runs" / "h100_profiles_session_v"
 
 
