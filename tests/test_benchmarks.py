@@ -4,6 +4,7 @@ A device call is capped (10 minutes, and `timeout` per part in gpu_run.sh), so e
 must write its JSON as rows arrive, not only at the end.
 """
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -1212,7 +1213,8 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
     from scripts import train
 
     commands = _still_to_run_commands()
-    assert len(commands) == 2, commands
+    assert len(commands) == 4, commands
+    tagged = {}
     for command in commands:
         words = shlex.split(command)
         env = dict(w.split("=", 1) for w in words[: words.index("bash")])
@@ -1221,6 +1223,44 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         config, _, seeds, _ = train._resolve_config(train.build_parser().parse_args(args))
         assert config.physics == env["EXPECT_PHYSICS"], command
         assert seeds == [4, 5, 6, 7], command
+        if "RUN_TAG" in env:
+            # runs side by side: started, not followed, each with its share of the card
+            assert (seconds, env["XLA_PYTHON_CLIENT_MEM_FRACTION"]) == ("0", "0.45"), command
+            tagged[env["RUN_TAG"]] = config
+    # step 1's pair: both types to 75k with the full runs' D_env, so the same programs' shapes
+    f32, bf16 = tagged["f32"], tagged["bf16"]
+    assert f32.total_steps == 75_000 and f32.env_buffer_capacity == 125_000
+    assert (f32.sac.matmul_dtype, bf16.sac.matmul_dtype) == ("float32", "bfloat16")
+    assert (f32.ensemble.matmul_dtype, bf16.ensemble.matmul_dtype) == ("float32", "bfloat16")
+    assert (
+        dataclasses.replace(
+            bf16,
+            sac=dataclasses.replace(bf16.sac, matmul_dtype="float32"),
+            ensemble=dataclasses.replace(bf16.ensemble, matmul_dtype="float32", flat_adam=True),
+        )
+        == f32
+    )
+    # its estimates: each run alone to 75k, from the first 75 epochs of the 125k runs (compile,
+    # epochs and the three evaluations), and the pair run one after the other on a shared card
+    alone = []
+    for run in (
+        "hopper_vec50_4seeds_125k_h100_session_az",
+        "hopper_vec50_4seeds_bf16_125k_h100_session_bc",
+    ):
+        records = [
+            json.loads(line)
+            for line in (ROOT / "benchmarks" / "runs" / run / "metrics.jsonl")
+            .read_text()
+            .splitlines()
+        ]
+        epochs = sum(r["time/epoch"] for r in records[:75])
+        evals = sum(r["time/eval"] for r in records[:75] if "eval/return_mean" in r)
+        alone.append(
+            (records[0]["time/compile"], epochs, epochs + evals + records[0]["time/compile"])
+        )
+    assert [round(x[1], 1) for x in alone] == [443.8, 370.5]
+    assert [round(x[2], -1) for x in alone] == [590, 520]
+    assert round(max(x[0] for x in alone) + sum(x[2] - x[0] for x in alone), -1) == 980
 
 
 def test_precision_fit_collects_the_environments_transitions():
