@@ -1210,7 +1210,7 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
     typo cannot cost a device call."""
     import shlex
 
-    from scripts import train
+    from scripts import plot_curves, train
 
     commands = _still_to_run_commands()
     assert len(commands) == 4, commands
@@ -1247,12 +1247,9 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         "hopper_vec50_4seeds_125k_h100_session_az",
         "hopper_vec50_4seeds_bf16_125k_h100_session_bc",
     ):
-        records = [
-            json.loads(line)
-            for line in (ROOT / "benchmarks" / "runs" / run / "metrics.jsonl")
-            .read_text()
-            .splitlines()
-        ]
+        records = plot_curves.read_records(
+            str(ROOT / "benchmarks" / "runs" / run / "metrics.jsonl")
+        )
         epochs = sum(r["time/epoch"] for r in records[:75])
         evals = sum(r["time/eval"] for r in records[:75] if "eval/return_mean" in r)
         alone.append(
