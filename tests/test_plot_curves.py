@@ -355,6 +355,16 @@ def test_session_bc_runs_against_their_float32_and_one_seed_counterparts():
             assert plot_curves.metric_quarters("r", records, key) == f"| r | {key} | 120 | {want} |"
 
 
+def test_runs_the_bfloat16_rank_test_pools_ran_mujoco_4_1():
+    """RESULTS.md's "Still to run" asks for MuJoCo 4.1.0 wheels, the version of the runs that
+    the rank test pools the new seeds with (session AF's run predates `run.versions`)."""
+    az = "benchmarks/runs/hopper_vec50_4seeds_125k_h100_session_az"
+    for path in (az, BF16_4_SEED_RUN, BFLOAT16_RUN):
+        versions = _committed_run(path)[1]["run"]["versions"]
+        assert (versions["mujoco"], versions["mujoco-mjx"]) == ("4.1.0", "4.1.0"), path
+    assert "versions" not in _committed_run(FLOAT32_50_ENV_RUN)[1]["run"]
+
+
 def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
     """Epoch times built from known costs: 2 s fixed, 0.5 ms a fit step, 30 ms a rollout step."""
     records = [{"epoch": 1, "time/epoch": 1.0, "model/fits": [0, 0], "model/epochs": [None, None]}]
