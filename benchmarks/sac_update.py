@@ -13,9 +13,11 @@ target, entropy-regularised target, learned temperature, Adam, Polyak):
 * `project_fused`: the same with `passes="fused"` (one policy pass, one 6-member critic pass).
 * `project_flat`, `project_fused_flat`: those two with Adam over one flat parameter vector
   (`optax.flatten`), to see whether one optimiser kernel instead of one per leaf pays.
-* `project_bcast`: `project` with `SACConfig.critic_input="broadcast"` (the critics' shared
-  input broadcast to both members and one batched first-layer product, which needs no
-  transpose to member-major, forward or backward).
+* `project_shared`: `project` with `SACConfig.critic_input="shared"` (the critics' shared
+  input through one [in, 2 x hidden] first-layer product, transposed to member-major forward
+  and backward), the default until session BF; the default broadcasts the input to both
+  members and runs one batched product, which needs no transpose. Files written before that
+  change name the shared layer `project` and the broadcast `project_bcast`.
 * `project_bf16`: `project` with `SACConfig.matmul_dtype="bfloat16"` (bfloat16 products with
   float32 sums, `mbpo_jax.precision`).
 * `floor`: written here with plain jnp matmuls and optax, no abstraction and no fusion tricks:
@@ -92,9 +94,11 @@ def project_impl(
     passes: str = "grouped",
     flat=False,
     matmul="float32",
-    critic_input="shared",
+    critic_input=None,
 ):
-    cfg = dataclasses.replace(cfg, passes=passes, matmul_dtype=matmul, critic_input=critic_input)
+    cfg = dataclasses.replace(
+        cfg, passes=passes, matmul_dtype=matmul, critic_input=critic_input or cfg.critic_input
+    )
     sac = (_FlatAdamSAC if flat else SAC)(cfg, obs, act)
     return sac.init, sac.update_many
 
@@ -228,7 +232,7 @@ IMPLS: dict[str, Callable] = {
     "project_flat": functools.partial(project_impl, flat=True),
     "project_fused_flat": functools.partial(project_impl, passes="fused", flat=True),
     "project_bf16": functools.partial(project_impl, matmul="bfloat16"),
-    "project_bcast": functools.partial(project_impl, critic_input="broadcast"),
+    "project_shared": functools.partial(project_impl, critic_input="shared"),
     "floor": floor_impl,
     "brax": brax_impl,
 }

@@ -190,7 +190,12 @@ class MBPOConfig:
             # 2026-12-16), whose optimiser state a flat Adam's template would not restore
             ensemble.setdefault("flat_adam", False)
         d["ensemble"] = _build(EnsembleConfig, ensemble)
-        d["sac"] = _build(SACConfig, d.get("sac", {}))
+        sac = dict(d.get("sac", {}))
+        if "sac" in d:
+            # a saved SAC without the key ran the critics' shared first layer as one product
+            # (the only layout until 2026-12-22); the parameters are the same either way
+            sac.setdefault("critic_input", "shared")
+        d["sac"] = _build(SACConfig, sac)
         d["env_options"] = tuple(tuple(p) for p in d.get("env_options", ()))
         d["rollout_schedule"] = tuple(d.get("rollout_schedule", cls.rollout_schedule))
         return _build(cls, d)

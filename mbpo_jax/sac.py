@@ -78,8 +78,9 @@ class SACConfig:
             layer (`TwinQ.broadcast_input`; the same values either way): "shared" (one
             [in, 2 * hidden] matmul, its output transposed to member-major) or "broadcast"
             (the input broadcast to both members and one batched matmul, whose output is
-            member-major already: no transpose kernels, where they cost). Only "grouped"
-            passes have such passes.
+            member-major already: no transpose kernels, where they cost; the default since
+            session BF measured it on an H100, 2.9% faster at 1 seed and 4.9-7.0% at 4-16).
+            Only "grouped" passes have such passes.
     """
 
     # structure
@@ -87,7 +88,7 @@ class SACConfig:
     batch_size: int = 256
     passes: str = "grouped"
     matmul_dtype: str = "float32"
-    critic_input: str = "shared"
+    critic_input: str = "broadcast"
     # numbers
     learning_rate: float = 3e-4
     discount: float = 0.99

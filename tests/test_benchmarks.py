@@ -345,9 +345,9 @@ def test_sac_update_interleaves_the_implementations_round_by_round(tmp_path, mon
     ]
     monkeypatch.undo()
     out = tmp_path / "sac.json"
-    args = "--updates 2 --repeats 2 --seeds 1 --impls project project_bcast --hidden 8 --batch 8"
+    args = "--updates 2 --repeats 2 --seeds 1 --impls project project_shared --hidden 8 --batch 8"
     rows = bench.main([*args.split(), "--interleave", "--out", str(out)])
-    assert [(r["impl"], len(r["times_s"])) for r in rows] == [("project", 2), ("project_bcast", 2)]
+    assert [(r["impl"], len(r["times_s"])) for r in rows] == [("project", 2), ("project_shared", 2)]
     assert json.loads(out.read_text())["rows"] == rows
     with pytest.raises(SystemExit):
         bench.main([*args.split(), "--interleave", "--trace", str(tmp_path / "tr")])
@@ -1137,7 +1137,8 @@ def test_committed_cpu_broadcast_files_of_session_be_give_the_quoted_figures():
     bench = _load("sac_update")
     cfg = SACConfig(hidden_sizes=(256, 256), batch_size=256)
     counts = []
-    for name in ("project", "project_bcast"):
+    # the shared layer was `project` and the broadcast `project_bcast` when these files ran
+    for name in ("project_shared", "project"):
         init, update_many = bench.IMPLS[name](cfg, 11, 3)
         keys = jax.random.split(jax.random.PRNGKey(0), 8)
         batches = jax.vmap(lambda k: bench.make_batches(k, 1, 256, 11, 3))(keys)
@@ -1202,6 +1203,78 @@ def test_committed_cpu_broadcast_files_of_session_be_give_the_quoted_figures():
         ([9.12, 6.46, 6.91], [9.01, 5.52, 5.98], 11.5, 13.37, 0.86),
         ([2.07, 1.37, 1.57], [2.03, 1.18, 1.3], 2.48, 2.93, 0.845),
     ]
+
+
+PROFILES_BF = ROOT / "benchmarks" / "runs" / "h100_profiles_session_bf"
+
+
+def test_committed_h100_broadcast_files_of_session_bf_give_the_quoted_figures():
+    """RESULTS.md (session BF): step 1 of "Still to run" and the seed sweep after it. In these
+    files `project` is the shared first layer and `project_bcast` the broadcast (the default
+    since)."""
+    import re
+    from collections import defaultdict
+
+    assert "H100" in (PROFILES_BF / "gpu.txt").read_text()
+
+    def table(name):
+        data = json.loads((PROFILES_BF / name).read_text())
+        assert "--interleave" in data["meta"]["command"] and data["meta"]["jax"] == "0.11.2"
+        return data["meta"]["xla_flags"], {
+            (r["impl"], r["seeds"]): round(r["us_per_update"], 1) for r in data["rows"]
+        }
+
+    flags, triton = table("sac_xla1.json")
+    assert flags == "" and triton == {
+        ("project", 1): 93.7,
+        ("project_bcast", 1): 91.0,
+        ("project", 8): 193.6,
+        ("project_bcast", 8): 184.2,
+    }
+    flags, cublas = table("sac_xla2.json")
+    assert flags == "--xla_gpu_enable_triton_gemm=false" and cublas == {
+        ("project", 1): 141.9,
+        ("project_bcast", 1): 134.9,
+        ("project", 8): 233.3,
+        ("project_bcast", 8): 220.3,
+    }
+    _, sweep = table("sac_seeds.json")
+    ratios = {
+        s: round(sweep[("project_bcast", s)] / sweep[("project", s)], 3) for s in (1, 4, 8, 16)
+    }
+    assert ratios == {1: 0.971, 4: 0.918, 8: 0.93, 16: 0.957}
+    assert [round(triton[("project_bcast", s)] / triton[("project", s)], 3) for s in (1, 8)] == [
+        0.971,
+        0.951,
+    ]
+    # 8 seeds against 1: the target compares one configuration with itself
+    eight = [
+        round(t[(i, 8)] / t[(i, 1)], 2)
+        for t in (triton, sweep)
+        for i in ("project", "project_bcast")
+    ]
+    assert eight == [2.07, 2.02, 2.1, 2.01]
+    # cuBLAS for XLA's products is slower than the Triton GEMMs the autotuner picks
+    assert [round(cublas[k] / triton[k], 2) for k in sorted(triton)] == [1.51, 1.21, 1.48, 1.2]
+
+    trace = json.loads((PROFILES_BF / "sac_trace8.json").read_text())
+    kinds = {}
+    for r in trace["rows"]:
+        by = defaultdict(float)
+        for k in r["traced_kernels_per_update"]:
+            by[re.sub(r"(_\d+)+$", "", k["name"])] += k["total_us"]
+        kinds[r["impl"]] = (round(r["us_per_update"], 1), by)
+    (shared_us, shared), (bcast_us, bcast) = kinds["project"], kinds["project_bcast"]
+    assert (shared_us, bcast_us) == (189.1, 183.5)
+    assert [round(sum(k.values()), 1) for k in (shared, bcast)] == [209.0, 201.3]
+    transposes = [
+        round(sum(v for n, v in k.items() if "transpose" in n), 1) for k in (shared, bcast)
+    ]
+    assert transposes == [19.4, 0.2]
+    assert [round(k["input_concatenate_fusion"], 1) for k in (shared, bcast)] == [7.5, 1.7]
+    # part of the saving moves to elementwise and reduction kernels
+    assert [round(k["loop_add_fusion"], 1) for k in (shared, bcast)] == [41.4, 47.6]
+    assert [round(k["gemm_fusion_dot"], 1) for k in (shared, bcast)] == [90.3, 92.0]
 
 
 def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
@@ -1368,10 +1441,10 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
     typo cannot cost a device call."""
     import shlex
 
-    from scripts import plot_curves, train
+    from scripts import train
 
     commands = _still_to_run_commands()
-    assert len(commands) == 4, commands
+    assert len(commands) == 3, commands
     configs = []
     for command in commands:
         words = shlex.split(command)
@@ -1381,20 +1454,24 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         config, _, seeds, _ = train._resolve_config(train.build_parser().parse_args(args))
         assert config.physics == env["EXPECT_PHYSICS"], command
         configs.append((seeds, config))
-    (sac_seeds, sac_only), (f32_seeds, f32), (_, f32_125k), (_, bf16_125k) = configs
-    # step 2: bfloat16 in SAC only, on the seeds of the float32 and bfloat16 4-seed runs
-    assert sac_seeds == [0, 1, 2, 3]
-    assert f32_seeds == [4, 5, 6, 7] and all(s == [4, 5, 6, 7] for s, _ in configs[1:])
+    (_, sac_only), (_, f32_125k), (_, bf16_125k) = configs
+    assert all(s == [4, 5, 6, 7] for s, _ in configs)
+    # step 1: bfloat16 in SAC only, to 75k with the full runs' D_env, so their programs' shapes
     assert (sac_only.sac.matmul_dtype, sac_only.ensemble.matmul_dtype) == ("bfloat16", "float32")
-    assert sac_only.ensemble.flat_adam
-    assert dataclasses.replace(sac_only, sac=f32.sac) == f32
-    # step 3: float32 to 75k with the full runs' D_env, so the same programs' shapes
-    assert f32.total_steps == 75_000 and f32.env_buffer_capacity == 125_000
-    assert (f32.sac.matmul_dtype, f32.ensemble.matmul_dtype) == ("float32", "float32")
-    # step 4: the same seeds to 125k, where the default capacity is the run's 125k
-    assert dataclasses.replace(f32, total_steps=125_000, env_capacity=0) == f32_125k
-    assert f32_125k.env_buffer_capacity == f32.env_buffer_capacity
-    # step 5: the 125k bfloat16 run is step 4's with the three bfloat16 settings
+    assert sac_only.ensemble.flat_adam and sac_only.sac.critic_input == "broadcast"
+    assert sac_only.total_steps == 75_000 and sac_only.env_buffer_capacity == 125_000
+    # step 2: float32 to 125k, where the default capacity is the run's 125k
+    assert (
+        dataclasses.replace(
+            sac_only,
+            sac=dataclasses.replace(sac_only.sac, matmul_dtype="float32"),
+            total_steps=125_000,
+            env_capacity=0,
+        )
+        == f32_125k
+    )
+    assert f32_125k.env_buffer_capacity == sac_only.env_buffer_capacity
+    # step 3: the 125k bfloat16 run is step 2's with the three bfloat16 settings
     assert (
         dataclasses.replace(
             bf16_125k,
@@ -1406,65 +1483,48 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         == f32_125k
     )
     assert bf16_125k.sac.matmul_dtype == bf16_125k.ensemble.matmul_dtype == "bfloat16"
-    # its estimates: each run alone to 75k, from the first 75 epochs of the 125k runs (compile,
-    # epochs and the three evaluations), and the pair run one after the other on a shared card
-    alone = []
+    # step 1's estimate: session BF's two runs of this shape to 75k, inside one call each
+    done = []
     for run in (
-        "hopper_vec50_4seeds_125k_h100_session_az",
-        "hopper_vec50_4seeds_bf16_125k_h100_session_bc",
+        "hopper_vec50_4seeds_sac_bf16_75k_h100_session_bf",
+        "hopper_vec50_seeds4to7_75k_h100_session_bf",
     ):
-        records = plot_curves.read_records(
-            str(ROOT / "benchmarks" / "runs" / run / "metrics.jsonl")
-        )
-        epochs = sum(r["time/epoch"] for r in records[:75])
-        evals = sum(r["time/eval"] for r in records[:75] if "eval/return_mean" in r)
-        alone.append(
-            (records[0]["time/compile"], epochs, epochs + evals + records[0]["time/compile"])
-        )
-    assert [round(x[1], 1) for x in alone] == [443.8, 370.5]
-    assert [round(x[2], -1) for x in alone] == [590, 520]
-    assert round(max(x[0] for x in alone) + sum(x[2] - x[0] for x in alone), -1) == 980
+        log = (ROOT / "benchmarks" / "runs" / run / "hopper_train.log").read_text()
+        done.append(float(log.split("done in ")[1].split("s;")[0]))
+    assert done == [612.9, 613.0] and max(done) < 565 + 300
 
 
-def test_still_to_run_sac_update_step_names_flags_and_impls_that_exist():
-    """The list's short step (the SAC update's implementations interleaved under XLA flag
-    sets, the default first, then traced) names implementations `sac_update.py` has and flags
-    this jaxlib's XLA accepts (an unknown flag aborts the process), and its processes' caps
+def test_still_to_run_epoch_step_names_a_preset_and_settings_that_resolve():
+    """The list's short step (whole epochs of today's defaults at 1 and 8 seeds) passes
+    `profile_epoch.py` a preset and settings that make a valid config, and its processes' caps
     fit a call, so a typo cannot cost a device call."""
     import re
     import shlex
 
-    (span,) = [s for s in _still_to_run_spans() if "sac_update.py" in s]
+    from mbpo_jax.config import override, preset
+
+    (span,) = [s for s in _still_to_run_spans() if "profile_epoch.py" in s]
     words = shlex.split(span)
     assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
     inner = words[3].replace("\\$", "$")  # bash unescapes \$ in double quotes; shlex does not
-    loop, traced = inner.split("; done; ", 1)
-    flag_sets = shlex.split(re.search(r"^i=0; for f in (.*?); do", loop).group(1))
-    assert flag_sets[0] == "" and len(flag_sets) >= 2, flag_sets  # the default flags first
-    assert 'XLA_FLAGS="$f"' in loop and "i=$((i+1))" in loop and "--interleave" in loop
-    assert "--out $RES/sac_xla$i.json" in loop
-    # the traced process last, its traces kept out of $OUT, and not interleaved (they conflict)
-    assert "XLA_FLAGS" not in traced and "--trace /tmp/" in traced
-    assert "--interleave" not in traced and "--out $RES/" in traced
-    caps = [int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/sac_update.py", inner)]
-    assert len(caps) == 2 and caps[0] * len(flag_sets) + caps[1] <= 570
-    impls = [m.split() for m in re.findall(r"--impls ([\w ]+?) --", inner)]
-    assert impls[0] == impls[1] and impls[0][0] == "project", impls
-    assert set(impls[0]) <= set(_load("sac_update").IMPLS), impls
-
-    probe = (
-        "import jax, jax.numpy as jnp; jax.jit(lambda x: x + 1)(jnp.ones(2)).block_until_ready()"
+    seeds = re.search(r"^for s in ([\d ]+); do", inner).group(1).split()
+    assert seeds == ["1", "8"]
+    (cap,) = [
+        int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/profile_epoch.py", inner)
+    ]
+    assert cap * len(seeds) <= 570
+    args = shlex.split(inner.split("benchmarks/profile_epoch.py", 1)[1].split(";", 1)[0])
+    assert "--no-split" in args and "--out" in args and "$RES/" in args[args.index("--out") + 1]
+    name = args[args.index("--preset") + 1]
+    sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+    cfg = override(preset(name), sets).validate()
+    # today's defaults: nothing but the shorter exploration, so the epochs are early ones
+    assert sets == ["init_exploration_steps=1000"] and cfg.num_envs == 50
+    assert (cfg.sac.critic_input, cfg.sac.matmul_dtype, cfg.ensemble.flat_adam) == (
+        "broadcast",
+        "float32",
+        True,
     )
-
-    def runs(flags: str) -> bool:
-        env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
-        return (
-            subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True).returncode
-            == 0
-        )
-
-    assert not runs("--xla_no_such_flag=true")  # the probe can fail
-    assert all(runs(f) for f in flag_sets[1:]), flag_sets
 
 
 def test_precision_fit_collects_the_environments_transitions():

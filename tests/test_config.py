@@ -135,6 +135,17 @@ def test_config_saved_before_flat_adam_loads_with_per_leaf_adam():
     assert MBPOConfig.from_dict(preset("hopper").to_dict()) == preset("hopper")
 
 
+def test_config_saved_before_critic_input_loads_with_the_shared_layer():
+    saved = preset("hopper").to_dict()
+    assert saved["sac"].pop("critic_input") == "broadcast"  # today's default
+    cfg = MBPOConfig.from_dict(json.loads(json.dumps(saved)))
+    # the run it describes ran the only layout there was then
+    assert cfg == override(preset("hopper"), ["sac.critic_input=shared"])
+    assert MBPOConfig.from_dict(preset("hopper").to_dict()) == preset("hopper")
+    # a file without a SAC section at all takes today's defaults throughout
+    assert MBPOConfig.from_dict({}).sac.critic_input == "broadcast"
+
+
 def test_solver_physics_validates():
     cfg = dataclasses.replace(preset("hopper"), physics="solver 4:1").validate()
     assert cfg.physics == "solver 4:1"

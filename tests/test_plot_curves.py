@@ -1,5 +1,6 @@
 """scripts.plot_curves: reading metrics.jsonl, the summary figures, clear errors."""
 
+import dataclasses
 import json
 import os
 
@@ -130,6 +131,16 @@ def _write_config(folder, config: MBPOConfig) -> None:
     (folder / "config.json").write_text(json.dumps({**config.to_dict(), "run": {"seeds": [0]}}))
 
 
+def _assert_ran(config: dict, quoted: MBPOConfig) -> None:
+    """A committed run's config.json (less its "run" record) is `quoted` as it ran: every run
+    committed so far ran the critics' shared first layer, the default until session BF (its
+    config either names it or, older than the field, loads as it)."""
+    ran = MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"})
+    assert ran == dataclasses.replace(
+        quoted, sac=dataclasses.replace(quoted.sac, critic_input="shared")
+    )
+
+
 def _committed_run(path: str) -> tuple[str, dict]:
     """(directory, config.json) of a run committed under benchmarks/runs/."""
     run = os.path.join(os.path.dirname(__file__), os.pardir, path)
@@ -161,7 +172,7 @@ def test_committed_4_seed_50_env_proof_run_gives_the_quoted_figures(capsys):
     run, config = _committed_run("benchmarks/runs/hopper_vec50_4seeds_125k_h100_session_az")
     assert config["run"]["seeds"] == [0, 1, 2, 3]
     quoted = override(preset("hopper-vec50"), ["eval_every=25", "eval_episodes=10"])
-    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    _assert_ran(config, quoted)
     with open(os.path.join(run, "gpu.txt")) as f:
         assert "H100" in f.read()
     with open(os.path.join(run, "hopper_train.log")) as f:
@@ -251,7 +262,7 @@ def test_committed_multi_seed_runs_of_session_bc_give_the_quoted_figures(path, c
     run, config = _committed_run(path)
     assert config["run"]["seeds"] == list(range(seeds))
     quoted = override(preset("hopper-vec50"), overrides)
-    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    _assert_ran(config, quoted)
     with open(os.path.join(run, "gpu.txt")) as f:
         assert "H100" in f.read()
     with open(os.path.join(run, "hopper_train.log")) as f:
@@ -386,7 +397,7 @@ def test_session_be_bfloat16_seeds_4_to_7_give_the_quoted_figures():
         preset("hopper-vec50"),
         ["total_steps=75000", "env_capacity=125000", "eval_every=25", "eval_episodes=10", *bf16],
     )
-    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    _assert_ran(config, quoted)
     # D_env has the 125k runs' shape, so the programs are theirs and only the run is shorter
     assert quoted.env_buffer_capacity == 125_000
     with open(os.path.join(run, "gpu.txt")) as f:
@@ -437,6 +448,130 @@ def test_session_be_bfloat16_seeds_4_to_7_give_the_quoted_figures():
     # after a Bonferroni correction over the three evaluations pooled here, and over five
     p75 = float(mannwhitneyu(f32, bf, alternative="two-sided").pvalue)
     assert (round(3 * p75, 3), round(5 * p75, 3)) == (0.021, 0.035)
+
+
+SAC_BF16_SEEDS_0_TO_3_RUN = "benchmarks/runs/hopper_vec50_4seeds_sac_bf16_75k_h100_session_bf"
+FLOAT32_SEEDS_4_TO_7_RUN = "benchmarks/runs/hopper_vec50_seeds4to7_75k_h100_session_bf"
+AZ_RUN = "benchmarks/runs/hopper_vec50_4seeds_125k_h100_session_az"
+
+
+@pytest.mark.parametrize(
+    "run,seeds,extra,compiled,done,epochs,evals,peak,returns",
+    [
+        (  # step 2: bfloat16 in SAC only, seeds 0-3
+            SAC_BF16_SEEDS_0_TO_3_RUN,
+            [0, 1, 2, 3],
+            ["sac.matmul_dtype=bfloat16"],
+            135.5,
+            612.9,
+            452.5,
+            17.5,
+            3.2,
+            [3407.1, 1642.1, 980.7, 3152.1],
+        ),
+        (  # step 3: float32 on seeds 4-7
+            FLOAT32_SEEDS_4_TO_7_RUN,
+            [4, 5, 6, 7],
+            [],
+            135.0,
+            613.0,
+            447.8,
+            23.4,
+            3.33,
+            [3326.3, 3380.1, 3241.0, 3046.0],
+        ),
+    ],
+)
+def test_session_bf_75k_runs_give_the_quoted_figures(
+    run, seeds, extra, compiled, done, epochs, evals, peak, returns
+):
+    """RESULTS.md (session BF): steps 2 and 3 of "Still to run", each 4 seeds to 75k."""
+    path, config = _committed_run(run)
+    assert config["run"]["seeds"] == seeds
+    assert (config["run"]["versions"]["mujoco"], config["run"]["versions"]["mujoco-mjx"]) == (
+        "4.1.0",
+        "4.1.0",
+    )
+    common = ["total_steps=75000", "env_capacity=125000", *EVALS]
+    quoted = override(preset("hopper-vec50"), [*common, *extra])
+    assert config["sac"]["critic_input"] == "shared"  # named, since the field existed
+    _assert_ran(config, quoted)
+    assert quoted.ensemble.matmul_dtype == "float32" and quoted.ensemble.flat_adam
+    with open(os.path.join(path, "gpu.txt")) as f:
+        assert "H100" in f.read()
+    with open(os.path.join(path, "hopper_train.log")) as f:
+        log = f.read()
+    assert f"compiled the epoch and the evaluation in {compiled}s" in log
+    assert f"done in {done}s" in log
+    records = plot_curves.read_records(os.path.join(path, "metrics.jsonl"))
+    assert [r["epoch"] for r in records] == list(range(1, 76))
+    assert {round(r["memory/peak_gib"], 2) for r in records} == {peak}
+    assert round(_epoch_seconds(run), 1) == epochs
+    assert round(sum(r["time/eval"] for r in records if "eval/return_mean" in r), 1) == evals
+    assert [round(x, 1) for x in _returns_at([run], 75_000)] == returns
+    # session AZ's run, which these are set against, spent 443.8 s on its first 75 epochs
+    assert round(_epoch_seconds(AZ_RUN, 75), 1) == 443.8
+
+
+def test_session_bf_pools_nine_float32_seeds_against_nine_bfloat16_ones():
+    """RESULTS.md (session BF): the rank tests with steps 2 and 3 pooled in."""
+    f32_runs = [AZ_RUN, FLOAT32_50_ENV_RUN, FLOAT32_SEEDS_4_TO_7_RUN]
+    bf_runs = [BF16_4_SEED_RUN, BFLOAT16_RUN, BF16_SEEDS_4_TO_7_RUN]
+    new = _returns_at([FLOAT32_SEEDS_4_TO_7_RUN], 75_000)
+    assert (round(float(np.mean(new)), 1), round(float(np.std(new)), 1)) == (3248.3, 126.9)
+    records = plot_curves.read_records(os.path.join(FLOAT32_SEEDS_4_TO_7_RUN, "metrics.jsonl"))
+    lengths = next(r["eval/length_mean"] for r in records if r["env_steps"] == 75_000)
+    assert lengths == [1000.0] * 4  # no episode ends early, unlike bfloat16's at 75k
+    got = {}
+    for n in (25_000, 50_000, 75_000):
+        f32, bf = _returns_at(f32_runs, n), _returns_at(bf_runs, n)
+        assert (len(f32), len(bf)) == (9, 9)
+        test = mannwhitneyu(f32, bf, alternative="two-sided")
+        got[n] = (
+            float(test.statistic),
+            round(float(test.pvalue), 3),
+            round(float(np.mean(f32)), 1),
+        )
+    assert got == {
+        25_000: (44.0, 0.791, 537.0),
+        50_000: (37.0, 0.791, 1542.0),
+        75_000: (76.0, 0.002, 3250.2),
+    }
+    f32, bf = _returns_at(f32_runs, 75_000), _returns_at(bf_runs, 75_000)
+    p75 = float(mannwhitneyu(f32, bf, alternative="two-sided").pvalue)
+    assert (round(3 * p75, 3), round(5 * p75, 3)) == (0.006, 0.01)
+    # every float32 seed at 75k is above 2,900; seven of the nine bfloat16 ones are below 2,600
+    assert round(min(f32), 1) == 2903.6 and sum(x < 2600 for x in bf) == 7
+    # the new float32 seeds alone against the five before them: no difference at 75k
+    old = _returns_at([AZ_RUN, FLOAT32_50_ENV_RUN], 75_000)
+    assert round(float(mannwhitneyu(old, new, alternative="two-sided").pvalue), 3) == 0.556
+
+    # bfloat16 in SAC only (step 2), seeds 0-3: between the two, resolved by neither
+    sac_bf = _returns_at([SAC_BF16_SEEDS_0_TO_3_RUN], 75_000)
+    assert (round(float(np.mean(sac_bf)), 1), round(float(np.std(sac_bf)), 1)) == (2295.5, 1015.5)
+    tests = {
+        name: (float(t.statistic), round(float(t.pvalue), 3))
+        for name, t in (
+            ("nine float32", mannwhitneyu(f32, sac_bf, alternative="two-sided")),
+            ("float32, same seeds", mannwhitneyu(_returns_at([AZ_RUN], 75_000), sac_bf)),
+            ("bfloat16 throughout", mannwhitneyu(sac_bf, bf, alternative="two-sided")),
+        )
+    }
+    assert tests == {
+        "nine float32": (26.0, 0.26),
+        "float32, same seeds": (11.0, 0.486),
+        "bfloat16 throughout": (22.0, 0.604),
+    }
+    records = plot_curves.read_records(os.path.join(SAC_BF16_SEEDS_0_TO_3_RUN, "metrics.jsonl"))
+    lengths = next(r["eval/length_mean"] for r in records if r["env_steps"] == 75_000)
+    assert sum(length < 1000 for length in lengths) == 2  # the two seeds below float32's range
+    # the same seeds with bfloat16 throughout (session BC) at 75k
+    assert [round(x, 1) for x in _returns_at([BF16_4_SEED_RUN], 75_000)] == [
+        3035.1,
+        1866.8,
+        593.5,
+        1160.7,
+    ]
 
 
 def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
@@ -540,7 +675,7 @@ def test_committed_one_seed_runs_give_the_quoted_figures(path, capsys):
     run, config = _committed_run(path)
     assert (config["total_steps"], config["run"]["seeds"]) == (125_000, [0])
     quoted = override(preset(name), overrides)
-    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    _assert_ran(config, quoted)
     with open(os.path.join(run, "gpu.txt")) as f:
         assert card in f.read()
     with open(os.path.join(run, "hopper_train.log")) as f:
@@ -564,7 +699,7 @@ def test_committed_cpu_line_search_checks_give_the_quoted_figures(physics, last,
     sets = ["num_envs=25", "total_steps=15000"]
     sets += ["physics=solver 4:1"] if physics == "ls1" else []
     quoted = override(preset("hopper-cpu-quick"), sets)
-    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    _assert_ran(config, quoted)
     assert config["run"]["seeds"] == [2, 3]
     assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
     assert last in capsys.readouterr().out
@@ -639,7 +774,7 @@ def test_committed_cpu_bfloat16_checks_give_the_quoted_figures(
     sets = ["num_envs=25", "total_steps=15000"]
     sets += [f"sac.matmul_dtype={matmul}", f"ensemble.matmul_dtype={matmul}"]
     quoted = override(preset("hopper-cpu-quick"), sets)
-    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    _assert_ran(config, quoted)
     assert config["run"]["seeds"] == seeds
     assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
     assert f"| r | 15000 | {last} | {len(seeds)} |" in capsys.readouterr().out
@@ -663,7 +798,7 @@ def test_committed_cpu_env_count_checks_give_the_quoted_figures(envs, last, mean
     """RESULTS.md's 50-env row quotes these CPU runs (session W, seeds 2 and 3)."""
     run, config = _committed_run(f"benchmarks/runs/cpu_session_w/ne{envs}_seeds23")
     quoted = override(preset("hopper-cpu-quick"), [f"num_envs={envs}", "total_steps=15000"])
-    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    _assert_ran(config, quoted)
     assert config["run"]["seeds"] == [2, 3]
     assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
     assert last in capsys.readouterr().out
@@ -743,7 +878,7 @@ def _check_seeds4to13_run(path: str, envs: int, last: str, capsys) -> None:
     run, config = _committed_run(f"benchmarks/runs/{path}")
     sets = [f"num_envs={envs}", "total_steps=15000", "physics=solver 4:1"]
     quoted = override(preset("hopper-cpu-quick"), sets)
-    assert MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"}) == quoted
+    _assert_ran(config, quoted)
     assert config["run"]["seeds"] == list(range(4, 14))
     assert plot_curves.main([run, "--summary", "--labels", "r"]) == 0
     assert f"| r | 15000 | {last} | 10 |" in capsys.readouterr().out

@@ -294,6 +294,7 @@ def test_config_validate_names_field(field, value):
 def test_defaults():
     c = SACConfig()
     assert c.hidden_sizes == (256, 256) and c.batch_size == 256
+    assert c.passes == "grouped" and c.critic_input == "broadcast"
     assert c.learning_rate == 3e-4 and c.discount == 0.99 and c.tau == 0.005
     assert SAC(c, 11, 3).target_entropy == -3.0
     hash(SAC(c, 11, 3))  # static under jit
