@@ -239,6 +239,17 @@ def test_fused_passes_and_broadcast_critic_input_train_like_grouped_passes():
         states.append(jax.jit(sac.update_many)(state, batches, jax.random.PRNGKey(5))[0])
     chex.assert_trees_all_close(states[0], states[1], atol=1e-5)
     chex.assert_trees_all_close(states[0], states[2], atol=1e-5)
+    # bfloat16 products take the broadcast too ("Still to run" runs SAC in bfloat16 with it)
+    low = []
+    for critic_input in ("shared", "broadcast"):
+        c = dataclasses.replace(cfg, matmul_dtype="bfloat16", critic_input=critic_input)
+        sac = SAC(c, 3, 2)
+        state = sac.init(jax.random.PRNGKey(0))
+        low.append(jax.jit(sac.update_many)(state, batches, jax.random.PRNGKey(5))[0])
+    chex.assert_trees_all_close(low[0], low[1], atol=1e-6)
+    # and they are bfloat16's values, not float32's
+    gaps = jax.tree.map(lambda a, b: jnp.max(jnp.abs(a - b)), low[1].q_params, states[2].q_params)
+    assert max(float(g) for g in jax.tree.leaves(gaps)) > 1e-5
 
 
 def test_act_shapes_bounds_and_determinism():
