@@ -97,7 +97,8 @@ def time_fit(
         max_epochs=epochs,
         patience=epochs + 1,
         steps_per_trip=spt,
-        flat_adam=adam == "flat",
+        flat_adam=adam.startswith("flat"),
+        moments_barrier=adam.endswith("_barrier"),
         holdout_chunk=holdout_chunk,
         matmul_dtype=matmul,
     )
@@ -152,7 +153,7 @@ def time_fit(
     }
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--rows", type=int, nargs="+", default=[20_000, 100_000])
     p.add_argument("--steps-per-trip", type=int, nargs="+", default=[1, 8])
@@ -167,9 +168,10 @@ def main(argv=None):
     p.add_argument(
         "--adam",
         nargs="+",
-        choices=["tree", "flat"],
+        choices=["tree", "flat", "tree_barrier", "flat_barrier"],
         default=["tree"],
-        help="Adam per parameter leaf (tree) or over one flat vector (EnsembleConfig.flat_adam)",
+        help="Adam per parameter leaf (tree) or over one flat vector (EnsembleConfig.flat_adam); "
+        "_barrier: with EnsembleConfig.moments_barrier",
     )
     p.add_argument(
         "--trips",
@@ -201,7 +203,11 @@ def main(argv=None):
         help="also trace one fit per row under DIR/<row> and list its device time per "
         "minibatch step by kernel (benchmarks/trace_summary.py)",
     )
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv=None):
+    a = build_parser().parse_args(argv)
     dev = jax.devices()[0]
     print(
         f"fit of 7 x 4x200, batch 256, {a.epochs} epochs, capacity {a.capacity or 'rows'}; "
@@ -209,7 +215,7 @@ def main(argv=None):
         f"{getattr(dev, 'device_kind', '')}"
     )
     print(
-        f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'adam':>5s} {'trips':>7s} {'chunk':>5s} "
+        f"{'rows':>8s} {'seeds':>5s} {'steps/trip':>10s} {'adam':>12s} {'trips':>7s} {'chunk':>5s} "
         f"{'matmul':>8s} "
         f"{'steps':>6s} {'fit s':>7s} "
         f"{'ms/step':>8s} {'kernels':>7s} {'copies':>6s}"
@@ -236,7 +242,7 @@ def main(argv=None):
                 )
                 rows.append(r)
                 print(
-                    f"{n:8d} {seeds:5d} {spt:10d} {adam:>5s} {trips:>7s} {chunk:5d} {matmul:>8s} "
+                    f"{n:8d} {seeds:5d} {spt:10d} {adam:>12s} {trips:>7s} {chunk:5d} {matmul:>8s} "
                     f"{r['minibatch_steps']:6d} "
                     f"{r['fit_s']:7.3f} "
                     f"{r['ms_per_step']:8.3f} {r['trip_kernels']:7d} "

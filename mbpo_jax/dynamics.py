@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from mbpo_jax import model_fit, normalizer
 from mbpo_jax.normalizer import NormalizerState
@@ -69,6 +70,11 @@ STEP_MODES = ("random_elite", "stratified_elite", "member", "mean")
 # Initial log-variance bounds in normalised target space (PETS/MBPO: max 0.5, min -10).
 MAX_LOGVAR_INIT = 0.5
 MIN_LOGVAR_INIT = -10.0
+
+
+# Adam's constants (optax's defaults), named once: `DynamicsEnsemble.adam_updates` recomputes
+# the step from the state that `optimizer` builds with them.
+ADAM_B1, ADAM_B2, ADAM_EPS = 0.9, 0.999, 1e-8
 
 
 def mbpo_weight_decays(num_hidden: int) -> tuple[float, ...]:
@@ -125,6 +131,18 @@ class EnsembleConfig:
             flat`, benchmarks/RESULTS.md, session W); the CPU's step is as fast either way.
             Default True; False is the per-leaf Adam of runs saved before the default changed
             (structure; the result is the same up to float rounding).
+        moments_barrier: in each minibatch step, write the new Adam moments once (freeze
+            applied, behind `jax.lax.optimization_barrier`) and compute the parameter step
+            from them (`DynamicsEnsemble.adam_updates`), instead of letting XLA recompute the
+            moments inside the parameter update's fusion as well. Both fusions then read the
+            old moments while one overwrites them, so XLA copies every loop-carried moment
+            first: on this CPU the per-leaf step's 35 copies drop to 9 and the flat step's 8 to
+            5 (`benchmarks/fit_loop.py --adam tree tree_barrier --trips shared`;
+            benchmarks/RESULTS.md, session BF). It needs the seeds' shared minibatch trip
+            count (`fit`'s `axis_name`, as MBPO runs its fits): a batched loop predicate
+            selects every carried buffer against its old value and brings the copies back.
+            Default False until the card has measured it (structure; the same values up to
+            float rounding).
         holdout_chunk: holdout rows evaluated per trip of the holdout loop, which runs only
             ceil(holdout rows / holdout_chunk) trips: early in a run the holdout holds a few
             hundred rows, but its static size is set by the buffer's capacity (max_holdout =
@@ -156,6 +174,7 @@ class EnsembleConfig:
     logvar_bound_penalty: float = 0.01
     steps_per_trip: int = 1
     flat_adam: bool = True
+    moments_barrier: bool = False
     holdout_chunk: int = 1024
     matmul_dtype: str = "float32"
 
@@ -339,8 +358,32 @@ class DynamicsEnsemble:
     @property
     def optimizer(self) -> optax.GradientTransformation:
         """Adam; L2 decay is part of the loss (MBPO), not decoupled."""
-        adam = optax.adam(self.config.learning_rate)
+        adam = optax.adam(self.config.learning_rate, b1=ADAM_B1, b2=ADAM_B2, eps=ADAM_EPS)
         return optax.flatten(adam) if self.config.flat_adam else adam
+
+    def adam_updates(self, opt_state: optax.OptState, params: Params) -> Params:
+        """The step that `optimizer.update` returned along with `opt_state`, from that state.
+
+        Adam's step (Kingma & Ba 2015, Algorithm 1) needs only the updated moments and count:
+        -lr * mu_hat / (sqrt(nu_hat) + eps), mu_hat = mu / (1 - b1^t), nu_hat = nu / (1 -
+        b2^t), in optax's order of operations, so the values are the same.
+
+        Args:
+            opt_state: one member's `optimizer` state after its update.
+            params: that member's parameters (only their structure is read, to unflatten a
+                flat Adam's step).
+
+        Returns:
+            The step, shaped like `params`.
+        """
+        adam = opt_state[0]  # optax.adam = chain(scale_by_adam, scale_by_learning_rate)
+        mu_hat = jax.tree.map(lambda m: m / (1 - ADAM_B1**adam.count).astype(m.dtype), adam.mu)
+        nu_hat = jax.tree.map(lambda v: v / (1 - ADAM_B2**adam.count).astype(v.dtype), adam.nu)
+        step_size = -self.config.learning_rate
+        steps = jax.tree.map(lambda m, v: m / (jnp.sqrt(v) + ADAM_EPS) * step_size, mu_hat, nu_hat)
+        if self.config.flat_adam:
+            steps = ravel_pytree(params)[1](steps)
+        return steps
 
     # ----------------------------------------------------------------- init
 

@@ -128,12 +128,19 @@ def sgd_step(
         updates, o = opt.update(g, o, p)
         return optax.apply_updates(p, updates), o, data
 
-    new_p, new_o, data = jax.vmap(one)(params, opt_state, x, y)
-    return (
-        _select_members(active, new_p, params),
-        _select_members(active, new_o, opt_state),
-        data,
-    )
+    if not model.config.moments_barrier:
+        new_p, new_o, data = jax.vmap(one)(params, opt_state, x, y)
+        return (
+            _select_members(active, new_p, params),
+            _select_members(active, new_o, opt_state),
+            data,
+        )
+    # `EnsembleConfig.moments_barrier`: the moments first, written once, then the step read
+    # from them (the parameter update above goes unused, and XLA drops it)
+    _, new_o, data = jax.vmap(one)(params, opt_state, x, y)
+    new_o = jax.lax.optimization_barrier(_select_members(active, new_o, opt_state))
+    steps = jax.vmap(model.adam_updates)(new_o, params)
+    return _select_members(active, optax.apply_updates(params, steps), params), new_o, data
 
 
 # ----------------------------------------------------------------- fit

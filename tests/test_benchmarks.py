@@ -389,11 +389,18 @@ def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path)
     # at the first call's capacity, so that its tree row is the first call's first (one compile)
     flat_args = ["--rows", "600", "--epochs", "1", "--repeats", "1", "--steps-per-trip", "1"]
     flat_args += ["--capacity", "2000"]
-    (tree, flat) = bench.main([*flat_args, "--adam", "tree", "flat"])
-    assert (tree["adam"], flat["adam"]) == ("tree", "flat")
-    assert flat["minibatch_steps"] == tree["minibatch_steps"]
-    copies = [r["trip_kernels_by_op"].get("copy", 0) for r in (tree, flat)]
-    assert copies[1] < copies[0]
+    adams = ["tree", "flat", "tree_barrier", "flat_barrier"]
+    # shared trips, as MBPO's fits run: a batched predicate's select of every carried buffer
+    # would read the old moments again and bring the copies back
+    got = bench.main([*flat_args, "--adam", *adams, "--trips", "shared"])
+    assert [r["adam"] for r in got] == adams
+    assert len({r["minibatch_steps"] for r in got}) == 1
+    tree, flat, tree_barrier, flat_barrier = (r["trip_kernels_by_op"].get("copy", 0) for r in got)
+    assert flat < tree
+    # the moments written once before the step reads them: no copy of each loop-carried moment
+    # (on this CPU 35 -> 9 per leaf, 8 -> 5 flat)
+    assert tree_barrier < tree and flat_barrier < flat
+    assert [r["trip_kernels"] for r in got[2:]] < [r["trip_kernels"] for r in got[:2]]
     # --trace: one more fit under the profiler, its trace under DIR/<row>; a CPU trace has no
     # device process, so no kernel rows
     (traced,) = bench.main([*flat_args, "--adam", "flat", "--trace", str(tmp_path / "tr")])
@@ -1277,6 +1284,39 @@ def test_committed_h100_broadcast_files_of_session_bf_give_the_quoted_figures():
     assert [round(k["gemm_fusion_dot"], 1) for k in (shared, bcast)] == [90.3, 92.0]
 
 
+def test_committed_cpu_barrier_files_of_session_bf_give_the_quoted_figures():
+    """RESULTS.md's section "The Adam moments behind a barrier, CPU"."""
+    runs = ROOT / "benchmarks" / "runs" / "cpu_session_bf"
+    data = json.loads((runs / "fit_barrier.json").read_text())
+    assert "--trips shared" in data["meta"]["command"]
+    table = [
+        (r["seeds"], r["adam"], r["trip_kernels"], r["trip_kernels_by_op"].get("copy", 0))
+        for r in data["rows"]
+    ]
+    assert table == [
+        (1, "tree", 130, 35),
+        (1, "tree_barrier", 104, 9),
+        (1, "flat", 90, 8),
+        (1, "flat_barrier", 87, 5),
+        (8, "tree", 128, 35),
+        (8, "tree_barrier", 102, 9),
+        (8, "flat", 88, 8),
+        (8, "flat_barrier", 85, 5),
+    ]
+    ms = {(r["seeds"], r["adam"]): r["ms_per_step"] for r in data["rows"]}
+    ratios = [
+        round(ms[(s, f"{a}_barrier")] / ms[(s, a)] - 1, 3) for s in (1, 8) for a in ("tree", "flat")
+    ]
+    assert ratios == [0.122, 0.007, -0.062, -0.024]
+    epochs = {}
+    for m in ("false", "true"):
+        (r,) = json.loads((runs / f"e_s1_barrier_{m}.json").read_text())["rows"]
+        assert r["overrides"] == [f"ensemble.moments_barrier={m}"]
+        assert r["fit_steps"] == [40.0, 60.0, 80.0]
+        epochs[m] = [round(e, 2) for e in r["epoch_s_all"]]
+    assert epochs == {"false": [1.99, 1.1, 1.1], "true": [1.87, 1.08, 1.13]}
+
+
 def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
     """RESULTS.md (session BB) quotes these result files; recompute its figures from them."""
     assert "H100" in (PROFILES_BB / "gpu.txt").read_text()
@@ -1492,6 +1532,31 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         log = (ROOT / "benchmarks" / "runs" / run / "hopper_train.log").read_text()
         done.append(float(log.split("done in ")[1].split("s;")[0]))
     assert done == [612.9, 613.0] and max(done) < 565 + 300
+
+
+def test_still_to_run_fit_step_names_flags_that_fit_loop_parses():
+    """The list's fit-step probe parses as `fit_loop.py` arguments, compares each barrier form
+    with its plain form at 1 and 8 seeds under shared trips, and its cap fits a call."""
+    import re
+    import shlex
+
+    (span,) = [s for s in _still_to_run_spans() if "fit_loop.py" in s]
+    words = shlex.split(span)
+    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
+    inner = words[3].replace("\\$", "$")
+    (cap,) = [int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/fit_loop.py", inner)]
+    assert cap <= 570
+    args = shlex.split(inner.split("benchmarks/fit_loop.py", 1)[1])
+    a = _load("fit_loop").build_parser().parse_args(args)
+    assert a.seeds == [1, 8] and a.trips == ["shared"] and a.out.startswith("$RES/")
+    assert {"tree", "flat", "tree_barrier", "flat_barrier"} == set(a.adam)
+    # session X's rows, so its per-leaf and flat figures are the baseline of the plain forms
+    x = json.loads((ROOT / "benchmarks/runs/h100_profiles_session_x/fit_adam_cap.json").read_text())
+    assert (a.rows, a.capacity, a.steps_per_trip) == (
+        x["meta"]["args"]["rows"],
+        x["meta"]["args"]["capacity"],
+        x["meta"]["args"]["steps_per_trip"],
+    )
 
 
 def test_still_to_run_epoch_step_names_a_preset_and_settings_that_resolve():

@@ -229,6 +229,49 @@ def test_flat_adam_fits_as_the_per_leaf_adam_does():
     np.testing.assert_array_equal(got.elites, ref.elites)
 
 
+def test_moments_barrier_fits_as_without_it_with_members_stopping_apart():
+    """`moments_barrier`: the moments written first and the step read from them (the freeze of
+    stopped members included): the same fit, per leaf and flat."""
+    buf = _tiny_buffer(200)
+    # patience 1 stops the members at different epochs, so the freeze is exercised
+    cfg = dataclasses.replace(TINY_CFG, max_epochs=60, patience=1)
+    for flat in (False, True):
+        fits = []
+        for barrier in (False, True):
+            c = dataclasses.replace(cfg, flat_adam=flat, moments_barrier=barrier)
+            model = DynamicsEnsemble(c, 2, 1)
+            fits.append(
+                jax.jit(model.fit)(model.init(jax.random.PRNGKey(0)), buf, jax.random.key(7))
+            )
+        (ref, ref_m), (got, m) = fits
+        epochs = np.asarray(ref_m["member_epochs"])
+        assert len(set(epochs.tolist())) > 1 and epochs.max() < cfg.max_epochs, epochs
+        np.testing.assert_array_equal(m["member_epochs"], epochs)
+        # up to float rounding over 50 epochs (the fusions differ, so may their FMAs)
+        chex.assert_trees_all_close(got, ref, atol=1e-5)
+
+
+def test_adam_updates_recover_the_step_optax_returned():
+    """`DynamicsEnsemble.adam_updates` against optax's own step, after a few updates (so the
+    bias corrections are not 1), for one member's per-leaf and flat Adam."""
+    for flat in (False, True):
+        model = DynamicsEnsemble(dataclasses.replace(TINY_CFG, flat_adam=flat), 2, 1)
+        params = jax.tree.map(lambda x: x[0], model.init(jax.random.PRNGKey(0)).params)
+        opt = model.optimizer
+        state = opt.init(params)
+        # both jitted, as in the fit: eager and compiled powers b2^t differ in the last bit,
+        # which 1 - b2^t magnifies to 2e-5
+        update = jax.jit(opt.update)
+        for i in range(3):
+            grads = jax.tree.map(
+                lambda x, i=i: jax.random.normal(jax.random.PRNGKey(i), x.shape), params
+            )
+            step, state = update(grads, state, params)
+        got = jax.jit(model.adam_updates)(state, params)
+        chex.assert_trees_all_close(got, step, rtol=1e-6)
+        assert int(state[0].count) == 3
+
+
 def test_holdout_mse_in_chunks_equals_one_pass_and_skips_chunks_past_the_count():
     model = DynamicsEnsemble(dataclasses.replace(TINY_CFG, holdout_chunk=16), 2, 1)
     params = model.init(jax.random.PRNGKey(0)).params
