@@ -79,7 +79,7 @@ class SACConfig:
             [in, 2 * hidden] matmul, its output transposed to member-major) or "broadcast"
             (the input broadcast to both members and one batched matmul, whose output is
             member-major already: no transpose kernels, where they cost; the default since
-            session BF measured it on an H100, 2.9% faster at 1 seed and 4.9-7.0% at 4-16).
+            session BF measured it on an H100: 2.9% faster at 1 seed, 4.3-8.2% at 4-16 seeds).
             Only "grouped" passes have such passes.
     """
 
