@@ -189,6 +189,9 @@ class MBPOConfig:
             # a saved ensemble without the key fitted with per-leaf Adam (the default until
             # 2026-12-16), whose optimiser state a flat Adam's template would not restore
             ensemble.setdefault("flat_adam", False)
+            # nor did it write the moments behind a barrier (the default since 2026-12-22):
+            # the same values up to rounding, but a rerun should compile the step it ran
+            ensemble.setdefault("moments_barrier", False)
         d["ensemble"] = _build(EnsembleConfig, ensemble)
         sac = dict(d.get("sac", {}))
         if "sac" in d:

@@ -141,8 +141,13 @@ class EnsembleConfig:
             benchmarks/RESULTS.md, session BF). It needs the seeds' shared minibatch trip
             count (`fit`'s `axis_name`, as MBPO runs its fits): a batched loop predicate
             selects every carried buffer against its old value and brings the copies back.
-            Default False until the card has measured it (structure; the same values up to
-            float rounding).
+            On the H100 (session BG, 20,000 rows) flat Adam's step took 0.157 against 0.167
+            ms at 1 seed and 0.478 against 0.550 at 8, its copies 1 -> 0 and 2 -> 0; per-leaf
+            Adam's 0.182 against 0.195 at 1 seed but 0.483 against 0.446 at 8, where it had
+            no copies to lose and XLA fused it into 48 kernels instead of 41. Default True
+            (with the default flat Adam, faster at both seed counts); 8-seed runs with
+            `flat_adam=False` are faster without it. False is the step of runs saved before
+            the default changed (structure; the same values up to float rounding).
         holdout_chunk: holdout rows evaluated per trip of the holdout loop, which runs only
             ceil(holdout rows / holdout_chunk) trips: early in a run the holdout holds a few
             hundred rows, but its static size is set by the buffer's capacity (max_holdout =
@@ -174,7 +179,7 @@ class EnsembleConfig:
     logvar_bound_penalty: float = 0.01
     steps_per_trip: int = 1
     flat_adam: bool = True
-    moments_barrier: bool = False
+    moments_barrier: bool = True
     holdout_chunk: int = 1024
     matmul_dtype: str = "float32"
 

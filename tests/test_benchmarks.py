@@ -1317,6 +1317,95 @@ def test_committed_cpu_barrier_files_of_session_bf_give_the_quoted_figures():
     assert epochs == {"false": [1.99, 1.1, 1.1], "true": [1.87, 1.08, 1.13]}
 
 
+PROFILES_BG = ROOT / "benchmarks" / "runs" / "h100_profiles_session_bg"
+
+
+def test_committed_h100_barrier_files_of_session_bg_give_the_quoted_figures():
+    """RESULTS.md (session BG): steps 4 and 5 of "Still to run", the fit step with and without
+    the Adam moments' barrier, and whole 50-env epochs of the defaults at 1 and 8 seeds."""
+    assert "H100" in (PROFILES_BG / "gpu.txt").read_text()
+    data = json.loads((PROFILES_BG / "fit_barrier.json").read_text())
+    assert "--trips shared" in data["meta"]["command"] and data["meta"]["jax"] == "0.11.2"
+    assert data["meta"]["args"]["capacity"] == 125_000
+    table = {
+        (r["rows"], r["seeds"], r["adam"]): (
+            round(r["ms_per_step"], 3),
+            r["trip_kernels"],
+            r["trip_kernels_by_op"].get("copy", 0),
+        )
+        for r in data["rows"]
+    }
+    assert {k: v for k, v in table.items() if k[0] == 20_000} == {
+        (20_000, 1, "tree"): (0.195, 64, 12),
+        (20_000, 1, "flat"): (0.167, 53, 1),
+        (20_000, 1, "tree_barrier"): (0.182, 62, 4),
+        (20_000, 1, "flat_barrier"): (0.157, 53, 0),
+        (20_000, 8, "tree"): (0.446, 41, 0),
+        (20_000, 8, "flat"): (0.55, 44, 2),
+        (20_000, 8, "tree_barrier"): (0.483, 48, 0),
+        (20_000, 8, "flat_barrier"): (0.478, 43, 0),
+    }
+    ms = {(r["rows"], r["seeds"], r["adam"]): r["ms_per_step"] for r in data["rows"]}
+    ratios = {
+        (n, s, a): round(ms[(n, s, f"{a}_barrier")] / ms[(n, s, a)], 3)
+        for n in (2_000, 20_000)
+        for s in (1, 8)
+        for a in ("tree", "flat")
+    }
+    # the decision: flat Adam's barrier form is the faster at both seed counts and both sizes,
+    # per-leaf Adam's only at 1 seed
+    assert ratios == {
+        (2_000, 1, "tree"): 0.955,
+        (2_000, 1, "flat"): 0.961,
+        (2_000, 8, "tree"): 1.071,
+        (2_000, 8, "flat"): 0.891,
+        (20_000, 1, "tree"): 0.934,
+        (20_000, 1, "flat"): 0.942,
+        (20_000, 8, "tree"): 1.083,
+        (20_000, 8, "flat"): 0.869,
+    }
+    # at 8 seeds per-leaf Adam without the barrier stays the fastest step of the four
+    assert min((v[0], k[2]) for k, v in table.items() if k[:2] == (20_000, 8))[1] == "tree"
+
+    rows = {}
+    for s in (1, 8):
+        (r,) = _rows(PROFILES_BG / f"e50_default_s{s}.json")
+        assert (r["preset"], r["seeds"], r["overrides"]) == (
+            "hopper-vec50",
+            s,
+            ["init_exploration_steps=1000"],
+        )
+        rows[s] = r
+    epochs = {s: [round(e, 2) for e in r["epoch_s_all"]] for s, r in rows.items()}
+    assert epochs == {1: [2.85, 3.3, 3.31], 8: [5.66, 7.21, 9.26]}
+    assert {s: r["fit_steps"] for s, r in rows.items()} == {
+        1: [690.0, 3144.0, 3498.0],
+        8: [1700.0, 4160.0, 5049.0],
+    }
+    one, eight = (np.asarray(rows[s]["epoch_s_all"]) for s in (1, 8))
+    assert [round(float(x), 2) for x in eight / one] == [1.99, 2.19, 2.8]
+    assert round(float(eight.sum() / one.sum()), 2) == 2.34
+    assert [round(rows[s]["peak_gib"], 2) for s in (1, 8)] == [1.03, 7.43]
+    assert [round(rows[s]["compile_s"], 1) for s in (1, 8)] == [135.7, 151.8]
+    # outside the fits, by estimate: each epoch less its fit steps at the fit-loop's cost of
+    # the same card at 2,000 rows (the epochs fit 1,100-2,700 rows), flat Adam
+    cost = {s: table[(2_000, s, "flat")][0] * 1e-3 for s in (1, 8)}
+    fixed = {
+        s: np.asarray(rows[s]["epoch_s_all"]) - cost[s] * np.asarray(rows[s]["fit_steps"])
+        for s in (1, 8)
+    }
+    assert {s: [round(float(x), 2) for x in f] for s, f in fixed.items()} == {
+        1: [2.71, 2.64, 2.58],
+        8: [4.55, 4.49, 5.96],
+    }
+    # 1.69x over the first two epochs, 1.89x over all three: the third 8-seed epoch leaves
+    # 1.4 s more outside its fits, which this estimate does not explain
+    assert [round(float(fixed[8][:k].mean() / fixed[1][:k].mean()), 2) for k in (2, 3)] == [
+        1.69,
+        1.89,
+    ]
+
+
 def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
     """RESULTS.md (session BB) quotes these result files; recompute its figures from them."""
     assert "H100" in (PROFILES_BB / "gpu.txt").read_text()
@@ -1484,7 +1573,7 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
     from scripts import train
 
     commands = _still_to_run_commands()
-    assert len(commands) == 3, commands
+    assert len(commands) == 2, commands
     configs = []
     for command in commands:
         words = shlex.split(command)
@@ -1494,69 +1583,33 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         config, _, seeds, _ = train._resolve_config(train.build_parser().parse_args(args))
         assert config.physics == env["EXPECT_PHYSICS"], command
         configs.append((seeds, config))
-    (_, sac_only), (_, f32_125k), (_, bf16_125k) = configs
+    (_, f32_125k), (_, bf16_125k) = configs
     assert all(s == [4, 5, 6, 7] for s, _ in configs)
-    # step 1: bfloat16 in SAC only, to 75k with the full runs' D_env, so their programs' shapes
-    assert (sac_only.sac.matmul_dtype, sac_only.ensemble.matmul_dtype) == ("bfloat16", "float32")
-    assert sac_only.ensemble.flat_adam and sac_only.sac.critic_input == "broadcast"
-    assert sac_only.total_steps == 75_000 and sac_only.env_buffer_capacity == 125_000
-    # step 2: float32 to 125k, where the default capacity is the run's 125k
-    assert (
-        dataclasses.replace(
-            sac_only,
-            sac=dataclasses.replace(sac_only.sac, matmul_dtype="float32"),
-            total_steps=125_000,
-            env_capacity=0,
-        )
-        == f32_125k
-    )
-    assert f32_125k.env_buffer_capacity == sac_only.env_buffer_capacity
-    # step 3: the 125k bfloat16 run is step 2's with the three bfloat16 settings
+    # step 1: today's defaults to 125k, where the default capacity is the run's 125k
+    assert f32_125k.total_steps == f32_125k.env_buffer_capacity == 125_000
+    assert (f32_125k.sac.matmul_dtype, f32_125k.ensemble.matmul_dtype) == ("float32", "float32")
+    assert f32_125k.ensemble.flat_adam and f32_125k.ensemble.moments_barrier
+    assert f32_125k.sac.critic_input == "broadcast"
+    # step 2: step 1's run with session BC's bfloat16 settings, its per-leaf Adam without the
+    # barrier included (the faster per-leaf step at 8 seeds, and the program session BC ran)
     assert (
         dataclasses.replace(
             bf16_125k,
             sac=dataclasses.replace(bf16_125k.sac, matmul_dtype="float32"),
             ensemble=dataclasses.replace(
-                bf16_125k.ensemble, matmul_dtype="float32", flat_adam=True
+                bf16_125k.ensemble, matmul_dtype="float32", flat_adam=True, moments_barrier=True
             ),
         )
         == f32_125k
     )
     assert bf16_125k.sac.matmul_dtype == bf16_125k.ensemble.matmul_dtype == "bfloat16"
-    # step 1's estimate: session BF's two runs of this shape to 75k, inside one call each
-    done = []
-    for run in (
-        "hopper_vec50_4seeds_sac_bf16_75k_h100_session_bf",
-        "hopper_vec50_seeds4to7_75k_h100_session_bf",
-    ):
-        log = (ROOT / "benchmarks" / "runs" / run / "hopper_train.log").read_text()
-        done.append(float(log.split("done in ")[1].split("s;")[0]))
-    assert done == [612.9, 613.0] and max(done) < 565 + 300
-
-
-def test_still_to_run_fit_step_names_flags_that_fit_loop_parses():
-    """The list's fit-step probe parses as `fit_loop.py` arguments, compares each barrier form
-    with its plain form at 1 and 8 seeds under shared trips, and its cap fits a call."""
-    import re
-    import shlex
-
-    (span,) = [s for s in _still_to_run_spans() if "fit_loop.py" in s]
-    words = shlex.split(span)
-    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
-    inner = words[3].replace("\\$", "$")
-    (cap,) = [int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/fit_loop.py", inner)]
-    assert cap <= 570
-    args = shlex.split(inner.split("benchmarks/fit_loop.py", 1)[1])
-    a = _load("fit_loop").build_parser().parse_args(args)
-    assert a.seeds == [1, 8] and a.trips == ["shared"] and a.out.startswith("$RES/")
-    assert {"tree", "flat", "tree_barrier", "flat_barrier"} == set(a.adam)
-    # session X's rows, so its per-leaf and flat figures are the baseline of the plain forms
-    x = json.loads((ROOT / "benchmarks/runs/h100_profiles_session_x/fit_adam_cap.json").read_text())
-    assert (a.rows, a.capacity, a.steps_per_trip) == (
-        x["meta"]["args"]["rows"],
-        x["meta"]["args"]["capacity"],
-        x["meta"]["args"]["steps_per_trip"],
+    assert not (bf16_125k.ensemble.flat_adam or bf16_125k.ensemble.moments_barrier)
+    bc = json.loads(
+        (
+            ROOT / "benchmarks/runs/hopper_vec50_4seeds_bf16_125k_h100_session_bc/config.json"
+        ).read_text()
     )
+    assert bc["ensemble"]["flat_adam"] is False and "moments_barrier" not in bc["ensemble"]
 
 
 def test_still_to_run_epoch_step_names_a_preset_and_settings_that_resolve():
@@ -1584,12 +1637,17 @@ def test_still_to_run_epoch_step_names_a_preset_and_settings_that_resolve():
     sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
     cfg = override(preset(name), sets).validate()
     # today's defaults: nothing but the shorter exploration, so the epochs are early ones
+    # and session BG's `e50_default` files, the same command before the barrier, compare
     assert sets == ["init_exploration_steps=1000"] and cfg.num_envs == 50
     assert (cfg.sac.critic_input, cfg.sac.matmul_dtype, cfg.ensemble.flat_adam) == (
         "broadcast",
         "float32",
         True,
     )
+    assert cfg.ensemble.moments_barrier
+    assert args[args.index("--out") + 1] == "$RES/e50_barrier_s$s.json"
+    (before,) = _rows(PROFILES_BG / "e50_default_s8.json")
+    assert before["overrides"] == sets and before["preset"] == name
 
 
 def test_precision_fit_collects_the_environments_transitions():

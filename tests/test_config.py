@@ -146,6 +146,17 @@ def test_config_saved_before_critic_input_loads_with_the_shared_layer():
     assert MBPOConfig.from_dict({}).sac.critic_input == "broadcast"
 
 
+def test_config_saved_before_moments_barrier_loads_without_it():
+    saved = preset("hopper").to_dict()
+    assert saved["ensemble"].pop("moments_barrier") is True  # today's default
+    cfg = MBPOConfig.from_dict(json.loads(json.dumps(saved)))
+    # the run it describes compiled its fit's step without the barrier
+    assert cfg == override(preset("hopper"), ["ensemble.moments_barrier=false"])
+    assert cfg.ensemble.flat_adam  # the other saved fields keep what was saved
+    assert MBPOConfig.from_dict(preset("hopper").to_dict()) == preset("hopper")
+    assert MBPOConfig.from_dict({}).ensemble.moments_barrier
+
+
 def test_solver_physics_validates():
     cfg = dataclasses.replace(preset("hopper"), physics="solver 4:1").validate()
     assert cfg.physics == "solver 4:1"

@@ -247,22 +247,24 @@ def test_chunked_epoch_equals_the_per_step_epoch(run):
 
 
 def test_moments_barrier_runs_the_same_epochs(run):
-    """`EnsembleConfig.moments_barrier` inside the whole epoch (the fits under the seed vmap
-    with their shared trip count): the same two epochs as the default's, up to rounding."""
-    algo, states, metrics = run
+    """`EnsembleConfig.moments_barrier` (the default) inside the whole epoch, the fits under
+    the seed vmap with their shared trip count: the same two epochs as without it, up to
+    rounding."""
+    barrier, states, metrics = run
+    assert barrier.config.ensemble.moments_barrier
     cfg = dataclasses.replace(
-        algo.config,
-        ensemble=dataclasses.replace(algo.config.ensemble, moments_barrier=True),
+        barrier.config,
+        ensemble=dataclasses.replace(barrier.config.ensemble, moments_barrier=False),
     ).validate()
-    barrier, state = MBPO(cfg), _copy(states[0])
+    plain, state = MBPO(cfg), _copy(states[0])
     for _ in range(2):  # one exploration epoch, one learning epoch with two fits
-        state, m = barrier.train_epoch(state)
+        state, m = plain.train_epoch(state)
     _assert_same_run(state, states[2], tol=2e-2)
     # and the barrier is there: the compiled epoch copies fewer buffers (on this CPU the fit's
     # minibatch step 8 -> 5, its two flat moments no longer copied)
     copies = [
         jax.jit(a._train_epoch).lower(states[0]).compile().as_text().count(" copy(")
-        for a in (algo, barrier)
+        for a in (plain, barrier)
     ]
     assert copies[1] < copies[0], copies
     np.testing.assert_array_equal(m["model/fits"], metrics[1]["model/fits"])

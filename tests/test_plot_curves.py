@@ -131,13 +131,16 @@ def _write_config(folder, config: MBPOConfig) -> None:
     (folder / "config.json").write_text(json.dumps({**config.to_dict(), "run": {"seeds": [0]}}))
 
 
-def _assert_ran(config: dict, quoted: MBPOConfig) -> None:
-    """A committed run's config.json (less its "run" record) is `quoted` as it ran: every run
-    committed so far ran the critics' shared first layer, the default until session BF (its
-    config either names it or, older than the field, loads as it)."""
+def _assert_ran(config: dict, quoted: MBPOConfig, critic_input: str = "shared") -> None:
+    """A committed run's config.json (less its "run" record) is `quoted` as it ran. Every run
+    committed so far fitted without the Adam moments' barrier, the default until session BG,
+    and all but session BG's ran the critics' shared first layer, the default until session
+    BF (a config either names such a field or, older than it, loads as it)."""
     ran = MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"})
     assert ran == dataclasses.replace(
-        quoted, sac=dataclasses.replace(quoted.sac, critic_input="shared")
+        quoted,
+        sac=dataclasses.replace(quoted.sac, critic_input=critic_input),
+        ensemble=dataclasses.replace(quoted.ensemble, moments_barrier=False),
     )
 
 
@@ -572,6 +575,74 @@ def test_session_bf_pools_nine_float32_seeds_against_nine_bfloat16_ones():
         593.5,
         1160.7,
     ]
+
+
+SAC_BF16_SEEDS_4_TO_7_RUN = "benchmarks/runs/hopper_vec50_seeds4to7_sac_bf16_75k_h100_session_bg"
+
+
+def test_session_bg_sac_bfloat16_seeds_4_to_7_give_the_quoted_figures():
+    """RESULTS.md (session BG): step 1 of "Still to run", bfloat16 in SAC only on seeds 4-7 to
+    75k, and the rank tests with its eight seeds against float32's nine and bfloat16's nine."""
+    path, config = _committed_run(SAC_BF16_SEEDS_4_TO_7_RUN)
+    assert config["run"]["seeds"] == [4, 5, 6, 7]
+    assert (config["run"]["versions"]["mujoco"], config["run"]["versions"]["mujoco-mjx"]) == (
+        "4.1.0",
+        "4.1.0",
+    )
+    quoted = override(
+        preset("hopper-vec50"),
+        ["total_steps=75000", "env_capacity=125000", *EVALS, "sac.matmul_dtype=bfloat16"],
+    )
+    # the broadcast first layer, the default since session BF; the fit without the barrier
+    assert config["sac"]["critic_input"] == "broadcast"
+    assert config["ensemble"]["moments_barrier"] is False
+    _assert_ran(config, quoted, critic_input="broadcast")
+    assert quoted.ensemble.matmul_dtype == "float32" and quoted.ensemble.flat_adam
+    with open(os.path.join(path, "gpu.txt")) as f:
+        assert "H100" in f.read()
+    with open(os.path.join(path, "hopper_train.log")) as f:
+        log = f.read()
+    assert "compiled the epoch and the evaluation in 116.5s" in log and "done in 577.0s" in log
+    records = plot_curves.read_records(os.path.join(path, "metrics.jsonl"))
+    assert [r["epoch"] for r in records] == list(range(1, 76))
+    assert {round(r["memory/peak_gib"], 2) for r in records} == {3.2}
+    assert round(_epoch_seconds(SAC_BF16_SEEDS_4_TO_7_RUN), 1) == 435.7
+    assert round(sum(r["time/eval"] for r in records if "eval/return_mean" in r), 1) == 18.7
+    # the same seeds' float32 run (session BF, the shared first layer) spent 447.8 s
+    assert round(_epoch_seconds(FLOAT32_SEEDS_4_TO_7_RUN), 1) == 447.8
+    new = _returns_at([SAC_BF16_SEEDS_4_TO_7_RUN], 75_000)
+    assert [round(x, 1) for x in new] == [2885.8, 3166.7, 3402.4, 1155.1]
+    assert (round(float(np.mean(new)), 1), round(float(np.std(new)), 1)) == (2652.5, 883.6)
+    lengths = next(r["eval/length_mean"] for r in records if r["env_steps"] == 75_000)
+    assert sum(length < 1000 for length in lengths) == 2
+    # the same seeds in float32: three of four ahead, unresolved
+    same = mannwhitneyu(_returns_at([FLOAT32_SEEDS_4_TO_7_RUN], 75_000), new)
+    assert (float(same.statistic), round(float(same.pvalue), 3)) == (11.0, 0.486)
+
+    f32_runs = [AZ_RUN, FLOAT32_50_ENV_RUN, FLOAT32_SEEDS_4_TO_7_RUN]
+    bf_runs = [BF16_4_SEED_RUN, BFLOAT16_RUN, BF16_SEEDS_4_TO_7_RUN]
+    sac_runs = [SAC_BF16_SEEDS_0_TO_3_RUN, SAC_BF16_SEEDS_4_TO_7_RUN]
+    got = {}
+    for n in (25_000, 50_000, 75_000):
+        f32, bf, sac = (_returns_at(r, n) for r in (f32_runs, bf_runs, sac_runs))
+        assert (len(f32), len(sac), len(bf)) == (9, 8, 9)
+        a = mannwhitneyu(f32, sac, alternative="two-sided")
+        b = mannwhitneyu(sac, bf, alternative="two-sided")
+        got[n] = (
+            round(float(np.mean(sac)), 1),
+            (float(a.statistic), round(float(a.pvalue), 3)),
+            (float(b.statistic), round(float(b.pvalue), 3)),
+        )
+    assert got == {
+        25_000: (360.5, (37.0, 0.963), (39.0, 0.815)),
+        50_000: (1433.8, (41.0, 0.673), (33.0, 0.815)),
+        75_000: (2474.0, (52.0, 0.139), (49.0, 0.236)),
+    }
+    f32, bf, sac = (_returns_at(r, 75_000) for r in (f32_runs, bf_runs, sac_runs))
+    assert round(float(np.std(sac)), 1) == 968.5
+    # below every float32 seed at 75k (2,903.6): four of the eight, and seven of bfloat16's nine
+    assert [sum(x < min(f32) for x in r) for r in (sac, bf)] == [4, 7]
+    assert [round(x, 1) for x in sorted(sac)[:4]] == [980.7, 1155.1, 1642.1, 2885.8]
 
 
 def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
