@@ -1612,6 +1612,33 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
     assert bc["ensemble"]["flat_adam"] is False and "moments_barrier" not in bc["ensemble"]
 
 
+def test_still_to_run_fit_trace_names_flags_that_fit_loop_parses():
+    """The list's fit-step trace parses as `fit_loop.py` arguments, traces flat Adam with and
+    without the barrier at 1 and 8 seeds under shared trips, and its cap fits a call."""
+    import re
+    import shlex
+
+    (span,) = [s for s in _still_to_run_spans() if "fit_loop.py" in s]
+    words = shlex.split(span)
+    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
+    inner = words[3].replace("\\$", "$")
+    (cap,) = [int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/fit_loop.py", inner)]
+    assert cap <= 570
+    a = (
+        _load("fit_loop")
+        .build_parser()
+        .parse_args(shlex.split(inner.split("benchmarks/fit_loop.py", 1)[1]))
+    )
+    assert a.seeds == [1, 8] and a.trips == ["shared"] and a.out.startswith("$RES/")
+    assert a.adam == ["flat", "flat_barrier"] and a.trace
+    # session BG's rows at 20,000 rows, so its timed steps are the baseline of the traced ones
+    bg = json.loads((PROFILES_BG / "fit_barrier.json").read_text())["meta"]["args"]
+    assert a.rows == [20_000] and (a.capacity, a.steps_per_trip) == (
+        bg["capacity"],
+        bg["steps_per_trip"],
+    )
+
+
 def test_still_to_run_epoch_step_names_a_preset_and_settings_that_resolve():
     """The list's short step (whole epochs of today's defaults at 1 and 8 seeds) passes
     `profile_epoch.py` a preset and settings that make a valid config, and its processes' caps
