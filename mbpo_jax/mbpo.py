@@ -42,11 +42,7 @@ from mbpo_jax.evaluation import Episodes, run_episodes
 from mbpo_jax.replay import ReplayBuffer
 from mbpo_jax.rollout import branched_rollout, rollout_length
 from mbpo_jax.sac import SAC, SACState
-from mbpo_jax.types import Transition
-
-# The name of the vmap axis over seeds around the model phase: the seeds' fits share their
-# minibatch and holdout loops' trip counts over it (`DynamicsEnsemble.fit`'s `axis_name`).
-SEED_AXIS = "seeds"
+from mbpo_jax.types import SEED_AXIS, Transition
 
 Metrics = dict[str, jax.Array]
 

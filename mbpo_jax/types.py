@@ -6,6 +6,11 @@ import jax
 
 PRNGKey = jax.Array
 
+# The name of the vmap axis over seeds in the compiled training steps (MBPO's model phase, the
+# planners' MBRL epoch): the seeds' fits share their minibatch and holdout loops' trip counts
+# over it (`DynamicsEnsemble.fit`'s `axis_name`).
+SEED_AXIS = "seeds"
+
 
 class Transition(NamedTuple):
     """One environment (or model) transition; leaves may carry any leading batch axes.

@@ -96,6 +96,64 @@ def test_learned_model_loop_improves_and_reports_mbpo_metrics():
     assert returns[-1] > -8.0, returns
 
 
+def test_seeds_fit_with_shared_trip_counts_as_each_seed_alone():
+    """Under `train_epoch`'s seed vmap the seeds' fits share their loops' trip counts (the
+    largest seed's; a seed with fewer minibatches takes masked steps): each seed's fitted
+    model is the one it gets alone."""
+    agent = _agent()
+    s0 = agent.init([0, 1])
+    # seed 1 fits on fewer rows: fewer minibatches an epoch, a smaller holdout
+    rows = jnp.asarray([40, 24], s0.buffer.size.dtype)
+    s0 = s0.replace(buffer=s0.buffer.replace(size=rows, pos=rows))
+    both, m = agent.train_epoch(s0)
+    for i in (0, 1):
+        alone, mi = agent.train_epoch(jax.tree.map(lambda x, i=i: x[i : i + 1], s0))
+        for a, b in zip(
+            jax.tree.leaves(both.model.params), jax.tree.leaves(alone.model.params), strict=True
+        ):
+            np.testing.assert_allclose(a[i], b[0], rtol=1e-4, atol=1e-5)
+        for name in ("model/holdout_mse", "model/epochs"):
+            np.testing.assert_allclose(m[name][i], mi[name][0], rtol=1e-4, err_msg=name)
+    # the two seeds' fits did differ in length, so the shared count was exercised
+    assert int(m["model/num_train"][0]) > int(m["model/num_train"][1])
+
+
+def test_seed_vmap_shares_the_fits_trip_counts(monkeypatch):
+    """With the seed axis the fit's minibatch and holdout loops take one trip count for all
+    seeds, so their predicates are not batched; without it they are (as `model_fit`'s test
+    shows for the fit alone), and a batched predicate selects every carried buffer."""
+    from mbpo_jax.planners import agent as agent_module
+
+    agent = _agent()
+    s0 = agent.init([0, 1])
+
+    def predicates():
+        found = []
+
+        def walk(j):
+            for eqn in j.eqns:
+                if eqn.primitive.name == "while":
+                    found.append(eqn.params["cond_jaxpr"].jaxpr.outvars[0].aval.shape)
+                for value in eqn.params.values():
+                    for sub in value if isinstance(value, tuple) else (value,):
+                        sub = getattr(sub, "jaxpr", sub)
+                        if hasattr(sub, "eqns"):
+                            walk(sub)
+
+        walk(jax.make_jaxpr(agent.train_epoch.__wrapped__, static_argnums=0)(agent, s0).jaxpr)
+        return found
+
+    shared = predicates()
+    monkeypatch.setattr(agent_module, "SEED_AXIS", None)
+    jax.clear_caches()  # the traces are cached by function and arguments, not by the global
+    batched = predicates()
+    jax.clear_caches()
+    assert len(shared) == len(batched)
+    # the fit's three shared loops (the holdout before the epochs, the minibatches, the
+    # holdout after each epoch); its epoch loop stays per seed
+    assert batched.count((2,)) - shared.count((2,)) == 3, (shared, batched)
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="planner"):
         AgentConfig(planner="nope").validate()

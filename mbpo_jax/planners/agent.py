@@ -28,7 +28,7 @@ import envs
 from mbpo_jax import replay
 from mbpo_jax.planners import PlannerState, ensemble_model, make, names, true_model
 from mbpo_jax.planners.common import Planner, PlanningModel
-from mbpo_jax.types import PRNGKey, Transition
+from mbpo_jax.types import SEED_AXIS, PRNGKey, Transition
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,8 +102,8 @@ class TrueDynamics:
         del key
         return jnp.zeros(())
 
-    def fit(self, state, buffer, key):
-        del buffer, key
+    def fit(self, state, buffer, key, axis_name=None):
+        del buffer, key, axis_name
         return state, {}
 
 
@@ -264,7 +264,9 @@ class MBRLAgent:
     def _epoch_seed(self, s: AgentSeedState) -> tuple[AgentSeedState, dict[str, jax.Array]]:
         c, planner = self.config, self.planner
         k_fit, k_eps, k_pol, key = jax.random.split(s.key, 4)
-        model_state, fit_metrics = self.dynamics.fit(s.model, s.buffer, k_fit)
+        # under `train_epoch`'s seed vmap: one shared trip count per fit loop, so its predicate
+        # is not batched (a batched one selects every carried buffer at each trip)
+        model_state, fit_metrics = self.dynamics.fit(s.model, s.buffer, k_fit, SEED_AXIS)
 
         def episode(carry, k):
             ps, buf, pbuf = carry
@@ -302,4 +304,4 @@ class MBRLAgent:
     def train_epoch(self, state: AgentSeedState) -> tuple[AgentSeedState, dict[str, jax.Array]]:
         """One iteration of Algorithm 1 for every seed: fit, `episodes_per_epoch` MPC episodes,
         [distil]. Metrics have a leading [S] axis."""
-        return jax.vmap(self._epoch_seed)(state)
+        return jax.vmap(self._epoch_seed, axis_name=SEED_AXIS)(state)
