@@ -16,8 +16,10 @@ For each seed count S, this builds the preset, runs the random-exploration epoch
     python benchmarks/profile_epoch.py --combine e10.json e25.json e50.json
 
 Each timed epoch's model-fit minibatch steps are recorded with its time (`fit_steps`, counted
-as `scripts.plot_curves --fit-cost` counts them), since the fits stop early after a varying
-number of epochs and so blur a comparison of whole epochs. `--combine` reads such result files
+as `scripts.plot_curves --fit-cost` counts them: since session BG the steps the fits' compiled
+loops ran, `model/loop_steps`, before that an estimate that undercounts several seeds' fits),
+since the fits stop early after a varying number of epochs and so blur a comparison of whole
+epochs. `--combine` reads such result files
 (from several configurations whose fits are the same program, e.g. `--no-split` rows of
 different `num_envs`) and splits every timed epoch by least squares into a fixed part per row
 and one minibatch-step cost per fit program (`XLA_FLAGS`, seeds, ensemble): the rows' fixed
@@ -54,7 +56,7 @@ def _time(fn, *args, repeats=3):
     return (time.perf_counter() - t0) / repeats
 
 
-_FIT_KEYS = ("model/epochs", "model/fits", "model/num_train")
+_FIT_KEYS = ("model/epochs", "model/fits", "model/num_train", "model/loop_steps")
 
 
 def schedule_num_train(cfg: MBPOConfig, epoch: int) -> tuple[int, float]:

@@ -202,6 +202,11 @@ def fit(
           holdout_mse: float32 [M] of the kept snapshots (normalised targets);
           epochs: int32 scalar, epochs run;
           member_epochs: int32 [M], epochs each member trained;
+          loop_steps: int32 scalar, minibatch steps the compiled loop ran, masked ones
+              included (epochs x trips x steps_per_trip). Given `axis_name`, the shared
+              loops' count, which every seed runs: the most epochs of any seed times the
+              shared trips. What a fit costs under the seed vmap, where the slowest seed's
+              epochs set the work (the epoch loop runs until every seed has stopped);
           num_train, num_holdout: int32 scalars.
     """
     c = model.config
@@ -328,6 +333,8 @@ def fit(
         cond, body, carry
     )
     elites = jnp.argsort(best_mse)[: c.num_elites].astype(jnp.int32)
+    # under the seed vmap the epoch loop's predicate is per seed, so it runs the most epochs
+    loop_epochs = epoch if axis_name is None else jax.lax.pmax(epoch, axis_name)
     new_state = state.replace(
         params=best,
         opt_state=opt_state,
@@ -342,6 +349,7 @@ def fit(
         "holdout_mse": best_mse,
         "epochs": epoch,
         "member_epochs": m_epochs,
+        "loop_steps": loop_epochs * n_trips * spt,
         "num_train": n_train,
         "num_holdout": n_hold,
     }

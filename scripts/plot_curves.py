@@ -158,11 +158,20 @@ def timing(label: str, records: list[dict]) -> str:
 
 
 def fit_steps(record: dict, batch_size: int) -> float | None:
-    """Model-fit minibatch steps of one epoch record (see `--fit-cost`); None without a fit."""
+    """Model-fit minibatch steps of one epoch record (see `--fit-cost`); None without a fit.
+
+    Records with `model/loop_steps` (the mean over the epoch's fits of the steps each fit's
+    compiled loop ran) give fits x that, exact. Older records give fits x the largest seed's
+    mean fit epochs x minibatches: exact for one seed, an underestimate for several, where
+    each fit runs its own slowest seed's epochs and the slowest seed changes between fits.
+    """
     epochs = record.get("model/epochs", [None])
     if None in epochs or not any(record.get("model/fits", [0])):
         return None
     fits = max(record["model/fits"])
+    loop = record.get("model/loop_steps")
+    if loop is not None and None not in loop:
+        return float(round(fits * max(loop)))
     rows = max(record["model/num_train"])
     return float(fits * max(epochs) * np.ceil(rows / batch_size))
 

@@ -185,7 +185,8 @@ def test_profile_epoch_no_split_times_epochs_only_and_records_overrides(tmp_path
     table = capsys.readouterr().out.strip().splitlines()[-1].split()
     assert table[0] == "1" and table[3] == "nan"  # S, epoch, 1st, then the env part: not run
     # the fit schedule that --combine falls back on gives the recorded training rows, and the
-    # recorded minibatch steps are the fits x epochs x ceil(rows / batch) of plot_curves
+    # recorded minibatch steps, the fits' loops' own, are fits x epochs x ceil(rows / batch)
+    # for one seed (here under one minibatch a fit epoch)
     cfg = bench.override(preset("point_mass"), ["num_envs=2"])
     for j, (rows_j, epochs_j, steps_j) in enumerate(
         zip(row["num_train"], row["fit_epochs"], row["fit_steps"], strict=True)

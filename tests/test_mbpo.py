@@ -63,6 +63,12 @@ def test_epochs_run_finite_and_compile_once(run):
             assert np.all(np.isfinite(v)), name
     # the exploration epoch neither fits the model nor updates SAC
     assert metrics[0]["model/fits"][0] == 0
+    # the fits' loops are shared by the seeds, so they ran the same minibatch steps, at least
+    # one an epoch of the slowest seed's
+    for m in metrics[1:]:
+        steps = m["model/loop_steps"] * m["model/fits"]
+        assert steps[0] == steps[1] and steps[0] == np.round(steps[0])
+        assert np.all(m["model/loop_steps"] >= m["model/epochs"].max())
     assert np.isnan(metrics[0]["rollout/length"][0]) and np.isnan(metrics[0]["sac/critic_loss"][0])
 
 

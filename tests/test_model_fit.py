@@ -313,7 +313,7 @@ def test_holdout_chunks_change_the_fit_only_by_rounding():
 def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone():
     """`fit(..., axis_name)` under a seed vmap: one trip count (the largest) for all seeds.
 
-    Seeds of different data sizes (200 and 120 rows: 10 and 6 minibatches of 16) must each fit
+    Seeds of different data sizes (200 and 120 rows: 11 and 6 minibatches of 16) must each fit
     as they do alone; the smaller one's extra trips are masked steps.
     """
     t = _tiny()
@@ -336,6 +336,16 @@ def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone():
             m["train_loss_per_member"][i], ref_m["train_loss_per_member"], rtol=1e-5
         )
     assert int(m["num_train"][0]) != int(m["num_train"][1])
+    # the loop's steps: the slowest seed's epochs times the larger seed's minibatches, for
+    # both seeds; alone, each seed's own epochs times its own minibatches
+    bs = model.config.batch_size
+    batches = [-(-int(n) // bs) for n in m["num_train"]]
+    assert batches[0] > batches[1]
+    assert m["loop_steps"].tolist() == [max(m["epochs"].tolist()) * batches[0]] * 2
+    for i in range(2):
+        pick = functools.partial(jax.tree.map, lambda x, i=i: x[i])
+        _, ref_m = t["fit"](pick(states), pick(bufs), fit_keys[i])
+        assert int(ref_m["loop_steps"]) == int(ref_m["epochs"]) * batches[i]
 
     # the predicates' shapes: the epoch loop stays per seed; the holdout loops (before the
     # epochs and in each) and the minibatch loop are shared

@@ -645,6 +645,21 @@ def test_session_bg_sac_bfloat16_seeds_4_to_7_give_the_quoted_figures():
     assert [round(x, 1) for x in sorted(sac)[:4]] == [980.7, 1155.1, 1642.1, 2885.8]
 
 
+def test_fit_steps_take_the_loops_own_count_where_recorded():
+    """Two seeds, two fits an epoch, the slowest seed a different one in each: seed 0 ran 10
+    and 4 epochs, seed 1 4 and 10, 8 minibatches an epoch. The shared loops ran 10 + 10 epochs
+    (`model/loop_steps` 80 a fit), where the seeds' mean epochs (7 each) give 7 x 2 x 8."""
+    record = {
+        "model/fits": [2, 2],
+        "model/epochs": [7.0, 7.0],
+        "model/num_train": [2048.0, 2048.0],
+    }
+    assert plot_curves.fit_steps(record, 256) == 2 * 7 * 8  # older records: an underestimate
+    assert plot_curves.fit_steps({**record, "model/loop_steps": [80.0, 80.0]}, 256) == 160
+    # a record from an epoch without a fit has none, whatever its loop count says
+    assert plot_curves.fit_steps({**record, "model/fits": [0, 0]}, 256) is None
+
+
 def test_fit_cost_recovers_known_costs_by_least_squares(tmp_path, capsys):
     """Epoch times built from known costs: 2 s fixed, 0.5 ms a fit step, 30 ms a rollout step."""
     records = [{"epoch": 1, "time/epoch": 1.0, "model/fits": [0, 0], "model/epochs": [None, None]}]
