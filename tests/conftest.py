@@ -82,3 +82,28 @@ def jit_many_steps():
     jit = functools.partial(jax.jit, compiler_options=options or None)
     jit.options = options
     return jit
+
+
+def _while_predicate_shapes(jaxpr) -> list[tuple[int, ...]]:
+    """The predicate shape of every `while` in `jaxpr`, nested ones included, depth first: a
+    loop vmapped with a batched predicate shows the batch in it, a shared one shows ()."""
+    found = []
+
+    def walk(j):
+        for eqn in j.eqns:
+            if eqn.primitive.name == "while":
+                found.append(eqn.params["cond_jaxpr"].jaxpr.outvars[0].aval.shape)
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, tuple) else (value,):
+                    sub = getattr(sub, "jaxpr", sub)  # a ClosedJaxpr's own jaxpr
+                    if hasattr(sub, "eqns"):
+                        walk(sub)
+
+    walk(jaxpr)
+    return found
+
+
+@pytest.fixture(scope="session")
+def while_predicates():
+    """`fn(jaxpr) -> [shape, ...]`: the predicate shapes of its while loops (see above)."""
+    return _while_predicate_shapes

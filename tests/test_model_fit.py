@@ -310,7 +310,7 @@ def test_holdout_chunks_change_the_fit_only_by_rounding():
         np.testing.assert_allclose(m["holdout_mse"], ref_m["holdout_mse"], rtol=1e-5)
 
 
-def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone():
+def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone(while_predicates):
     """`fit(..., axis_name)` under a seed vmap: one trip count (the largest) for all seeds.
 
     Seeds of different data sizes (200 and 120 rows: 11 and 6 minibatches of 16) must each fit
@@ -350,21 +350,9 @@ def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone():
     # the predicates' shapes: the epoch loop stays per seed; the holdout loops (before the
     # epochs and in each) and the minibatch loop are shared
     def predicates(fn):
-        jaxpr = jax.make_jaxpr(jax.vmap(fn, axis_name="s"))(states, bufs, fit_keys).jaxpr
-        found = []
-
-        def walk(j):
-            for eqn in j.eqns:
-                if eqn.primitive.name == "while":
-                    found.append(eqn.params["cond_jaxpr"].jaxpr.outvars[0].aval.shape)
-                for value in eqn.params.values():
-                    for sub in value if isinstance(value, tuple) else (value,):
-                        sub = getattr(sub, "jaxpr", sub)  # a ClosedJaxpr's own jaxpr
-                        if hasattr(sub, "eqns"):
-                            walk(sub)
-
-        walk(jaxpr)
-        return found
+        return while_predicates(
+            jax.make_jaxpr(jax.vmap(fn, axis_name="s"))(states, bufs, fit_keys).jaxpr
+        )
 
     assert predicates(shared) == [(), (2,), (), ()]
     assert predicates(model.fit) == [(2,)] * 4

@@ -118,7 +118,7 @@ def test_seeds_fit_with_shared_trip_counts_as_each_seed_alone():
     assert int(m["model/num_train"][0]) > int(m["model/num_train"][1])
 
 
-def test_seed_vmap_shares_the_fits_trip_counts(monkeypatch):
+def test_seed_vmap_shares_the_fits_trip_counts(monkeypatch, while_predicates):
     """With the seed axis the fit's minibatch and holdout loops take one trip count for all
     seeds, so their predicates are not batched; without it they are (as `model_fit`'s test
     shows for the fit alone), and a batched predicate selects every carried buffer."""
@@ -128,20 +128,8 @@ def test_seed_vmap_shares_the_fits_trip_counts(monkeypatch):
     s0 = agent.init([0, 1])
 
     def predicates():
-        found = []
-
-        def walk(j):
-            for eqn in j.eqns:
-                if eqn.primitive.name == "while":
-                    found.append(eqn.params["cond_jaxpr"].jaxpr.outvars[0].aval.shape)
-                for value in eqn.params.values():
-                    for sub in value if isinstance(value, tuple) else (value,):
-                        sub = getattr(sub, "jaxpr", sub)
-                        if hasattr(sub, "eqns"):
-                            walk(sub)
-
-        walk(jax.make_jaxpr(agent.train_epoch.__wrapped__, static_argnums=0)(agent, s0).jaxpr)
-        return found
+        epoch = jax.make_jaxpr(agent.train_epoch.__wrapped__, static_argnums=0)
+        return while_predicates(epoch(agent, s0).jaxpr)
 
     shared = predicates()
     monkeypatch.setattr(agent_module, "SEED_AXIS", None)

@@ -151,6 +151,26 @@ def _committed_run(path: str) -> tuple[str, dict]:
         return run, json.load(f)
 
 
+def _card_run_75k(path: str, compiled: float, done: float, peak: float) -> list[dict]:
+    """The records of a committed 75-epoch H100 run of 4 seeds on MuJoCo 4.1.0, after checking
+    its log's compile and last line and its peak memory in every record."""
+    run, config = _committed_run(path)
+    assert (config["run"]["versions"]["mujoco"], config["run"]["versions"]["mujoco-mjx"]) == (
+        "4.1.0",
+        "4.1.0",
+    )
+    with open(os.path.join(run, "gpu.txt")) as f:
+        assert "H100" in f.read()
+    with open(os.path.join(run, "hopper_train.log")) as f:
+        log = f.read()
+    assert f"compiled the epoch and the evaluation in {compiled}s" in log
+    assert f"done in {done}s" in log
+    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+    assert [r["epoch"] for r in records] == list(range(1, 76))
+    assert {round(r["memory/peak_gib"], 2) for r in records} == {peak}
+    return records
+
+
 def test_committed_proof_run_gives_the_quoted_figures(capsys):
     """README.md and RESULTS.md quote this run; recompute its figures from the raw records."""
     run, config = _committed_run(PROOF_RUN)
@@ -385,12 +405,8 @@ BF16_SEEDS_4_TO_7_RUN = "benchmarks/runs/hopper_vec50_seeds4to7_bf16_75k_h100_se
 def test_session_be_bfloat16_seeds_4_to_7_give_the_quoted_figures():
     """RESULTS.md (session BE): step 4 of "Still to run", bfloat16 alone on seeds 4-7 to 75k,
     and the rank test with its seeds pooled, nine bfloat16 seeds against float32's five."""
-    run, config = _committed_run(BF16_SEEDS_4_TO_7_RUN)
+    _, config = _committed_run(BF16_SEEDS_4_TO_7_RUN)
     assert config["run"]["seeds"] == [4, 5, 6, 7]
-    assert (config["run"]["versions"]["mujoco"], config["run"]["versions"]["mujoco-mjx"]) == (
-        "4.1.0",
-        "4.1.0",
-    )
     bf16 = [
         "sac.matmul_dtype=bfloat16",
         "ensemble.matmul_dtype=bfloat16",
@@ -403,14 +419,7 @@ def test_session_be_bfloat16_seeds_4_to_7_give_the_quoted_figures():
     _assert_ran(config, quoted)
     # D_env has the 125k runs' shape, so the programs are theirs and only the run is shorter
     assert quoted.env_buffer_capacity == 125_000
-    with open(os.path.join(run, "gpu.txt")) as f:
-        assert "H100" in f.read()
-    with open(os.path.join(run, "hopper_train.log")) as f:
-        log = f.read()
-    assert "compiled the epoch and the evaluation in 112.0s" in log and "done in 503.5s" in log
-    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
-    assert [r["epoch"] for r in records] == list(range(1, 76))
-    assert {round(r["memory/peak_gib"], 2) for r in records} == {3.04}
+    records = _card_run_75k(BF16_SEEDS_4_TO_7_RUN, 112.0, 503.5, 3.04)
     # against the estimate of step 1 (370.5 s of epochs from session BC's first 75 epochs)
     assert round(_epoch_seconds(BF16_SEEDS_4_TO_7_RUN), 1) == 361.3
     evals = sum(r["time/eval"] for r in records if "eval/return_mean" in r)
@@ -489,26 +498,14 @@ def test_session_bf_75k_runs_give_the_quoted_figures(
     run, seeds, extra, compiled, done, epochs, evals, peak, returns
 ):
     """RESULTS.md (session BF): steps 2 and 3 of "Still to run", each 4 seeds to 75k."""
-    path, config = _committed_run(run)
+    _, config = _committed_run(run)
     assert config["run"]["seeds"] == seeds
-    assert (config["run"]["versions"]["mujoco"], config["run"]["versions"]["mujoco-mjx"]) == (
-        "4.1.0",
-        "4.1.0",
-    )
     common = ["total_steps=75000", "env_capacity=125000", *EVALS]
     quoted = override(preset("hopper-vec50"), [*common, *extra])
     assert config["sac"]["critic_input"] == "shared"  # named, since the field existed
     _assert_ran(config, quoted)
     assert quoted.ensemble.matmul_dtype == "float32" and quoted.ensemble.flat_adam
-    with open(os.path.join(path, "gpu.txt")) as f:
-        assert "H100" in f.read()
-    with open(os.path.join(path, "hopper_train.log")) as f:
-        log = f.read()
-    assert f"compiled the epoch and the evaluation in {compiled}s" in log
-    assert f"done in {done}s" in log
-    records = plot_curves.read_records(os.path.join(path, "metrics.jsonl"))
-    assert [r["epoch"] for r in records] == list(range(1, 76))
-    assert {round(r["memory/peak_gib"], 2) for r in records} == {peak}
+    records = _card_run_75k(run, compiled, done, peak)
     assert round(_epoch_seconds(run), 1) == epochs
     assert round(sum(r["time/eval"] for r in records if "eval/return_mean" in r), 1) == evals
     assert [round(x, 1) for x in _returns_at([run], 75_000)] == returns
@@ -583,12 +580,8 @@ SAC_BF16_SEEDS_4_TO_7_RUN = "benchmarks/runs/hopper_vec50_seeds4to7_sac_bf16_75k
 def test_session_bg_sac_bfloat16_seeds_4_to_7_give_the_quoted_figures():
     """RESULTS.md (session BG): step 1 of "Still to run", bfloat16 in SAC only on seeds 4-7 to
     75k, and the rank tests with its eight seeds against float32's nine and bfloat16's nine."""
-    path, config = _committed_run(SAC_BF16_SEEDS_4_TO_7_RUN)
+    _, config = _committed_run(SAC_BF16_SEEDS_4_TO_7_RUN)
     assert config["run"]["seeds"] == [4, 5, 6, 7]
-    assert (config["run"]["versions"]["mujoco"], config["run"]["versions"]["mujoco-mjx"]) == (
-        "4.1.0",
-        "4.1.0",
-    )
     quoted = override(
         preset("hopper-vec50"),
         ["total_steps=75000", "env_capacity=125000", *EVALS, "sac.matmul_dtype=bfloat16"],
@@ -598,14 +591,7 @@ def test_session_bg_sac_bfloat16_seeds_4_to_7_give_the_quoted_figures():
     assert config["ensemble"]["moments_barrier"] is False
     _assert_ran(config, quoted, critic_input="broadcast")
     assert quoted.ensemble.matmul_dtype == "float32" and quoted.ensemble.flat_adam
-    with open(os.path.join(path, "gpu.txt")) as f:
-        assert "H100" in f.read()
-    with open(os.path.join(path, "hopper_train.log")) as f:
-        log = f.read()
-    assert "compiled the epoch and the evaluation in 116.5s" in log and "done in 577.0s" in log
-    records = plot_curves.read_records(os.path.join(path, "metrics.jsonl"))
-    assert [r["epoch"] for r in records] == list(range(1, 76))
-    assert {round(r["memory/peak_gib"], 2) for r in records} == {3.2}
+    records = _card_run_75k(SAC_BF16_SEEDS_4_TO_7_RUN, 116.5, 577.0, 3.2)
     assert round(_epoch_seconds(SAC_BF16_SEEDS_4_TO_7_RUN), 1) == 435.7
     assert round(sum(r["time/eval"] for r in records if "eval/return_mean" in r), 1) == 18.7
     # the same seeds' float32 run (session BF, the shared first layer) spent 447.8 s
