@@ -17,7 +17,7 @@ For each seed count S, this builds the preset, runs the random-exploration epoch
 
 Each timed epoch's model-fit minibatch steps are recorded with its time (`fit_steps`, counted
 as `scripts.plot_curves --fit-cost` counts them: since session BG the steps the fits' compiled
-loops ran, `model/loop_steps`, before that an estimate that undercounts several seeds' fits),
+loops ran, `model/loop_steps`, before that an estimate, short for several seeds' fits),
 since the fits stop early after a varying number of epochs and so blur a comparison of whole
 epochs. `--combine` reads such result files
 (from several configurations whose fits are the same program, e.g. `--no-split` rows of

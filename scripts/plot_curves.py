@@ -161,9 +161,11 @@ def fit_steps(record: dict, batch_size: int) -> float | None:
     """Model-fit minibatch steps of one epoch record (see `--fit-cost`); None without a fit.
 
     Records with `model/loop_steps` (the mean over the epoch's fits of the steps each fit's
-    compiled loop ran) give fits x that, exact. Older records give fits x the largest seed's
-    mean fit epochs x minibatches: exact for one seed, an underestimate for several, where
-    each fit runs its own slowest seed's epochs and the slowest seed changes between fits.
+    compiled loop ran) give fits x that, exact. Older records give an estimate, fits x the
+    largest seed's mean fit epochs x the minibatches of the mean rows: exact where the
+    epoch's fits ran alike, short where the seeds' slowest changes between fits (each fit's
+    loops run its own slowest seed's epochs), and off by up to a minibatch an epoch where
+    the fits' rows straddle a minibatch boundary.
     """
     epochs = record.get("model/epochs", [None])
     if None in epochs or not any(record.get("model/fits", [0])):
