@@ -1407,6 +1407,111 @@ def test_committed_h100_barrier_files_of_session_bg_give_the_quoted_figures():
     ]
 
 
+PROFILES_BH = ROOT / "benchmarks" / "runs" / "h100_profiles_session_bh"
+
+
+def test_committed_h100_files_of_session_bh_give_the_quoted_figures():
+    """RESULTS.md (session BH): steps 3 and 4 of "Still to run", whole 50-env epochs of today's
+    defaults (the moments' barrier on) at 1 and 8 seeds, split with the fits' exact step counts,
+    and the flat fit step traced by kernel with and without the barrier."""
+    assert "H100" in (PROFILES_BH / "gpu.txt").read_text()
+    rows = {}
+    for s in (1, 8):
+        (r,) = _rows(PROFILES_BH / f"e50_barrier_s{s}.json")
+        assert (r["preset"], r["seeds"], r["overrides"]) == (
+            "hopper-vec50",
+            s,
+            ["init_exploration_steps=1000"],
+        )
+        rows[s] = r
+    assert preset("hopper-vec50").ensemble.moments_barrier  # the default the files ran
+    epochs = {s: [round(e, 2) for e in r["epoch_s_all"]] for s, r in rows.items()}
+    assert epochs == {1: [2.84, 3.37, 3.2], 8: [5.72, 7.18, 8.72]}
+    # the steps the fits' loops ran (`model/loop_steps`), no longer an estimate
+    steps = {s: r["fit_steps"] for s, r in rows.items()}
+    assert steps == {1: [625.0, 3698.0, 2973.0], 8: [2395.0, 5400.0, 8730.0]}
+    one, eight = (np.asarray(rows[s]["epoch_s_all"]) for s in (1, 8))
+    assert [round(float(x), 2) for x in eight / one] == [2.01, 2.13, 2.73]
+    assert round(float(eight.sum() / one.sum()), 2) == 2.3  # session BG's, without it: 2.34
+    assert [round(rows[s]["peak_gib"], 2) for s in (1, 8)] == [1.03, 7.43]
+    assert [round(rows[s]["compile_s"], 1) for s in (1, 8)] == [110.6, 118.8]
+    split = _load("profile_epoch").combine(
+        [str(PROFILES_BH / f"e50_barrier_s{s}.json") for s in (1, 8)]
+    )
+    fixed = [r["fixed_s"] for r in split["rows"]]
+    cost = [split["ms_per_fit_step"][f"XLA_FLAGS='' S={s}"] for s in (1, 8)]
+    assert ([round(f, 2) for f in fixed], [round(c, 3) for c in cost]) == (
+        [2.73, 4.6],
+        [0.167, 0.474],
+    )
+    assert round(split["mean_abs_residual_s"], 3) == 0.02
+    # over the three epochs: outside the fits 1.68x; the fits 6.41x, from 2.26x the steps (the
+    # slowest seed's epochs) at 2.83x the step cost
+    outside = [3 * f for f in fixed]
+    fits = [sum(steps[s]) * c * 1e-3 for s, c in zip((1, 8), cost, strict=True)]
+    assert [round(x, 2) for x in outside + fits] == [8.19, 13.79, 1.22, 7.83]
+    assert round(outside[1] / outside[0], 2) == 1.68 and round(fits[1] / fits[0], 2) == 6.41
+    assert round(sum(steps[8]) / sum(steps[1]), 2) == 2.26 and round(cost[1] / cost[0], 2) == 2.83
+    # if the 8 seeds' fits had run the one seed's steps: 1.83x (an estimate, not a run)
+    assert round((outside[1] + sum(steps[1]) * cost[1] * 1e-3) / one.sum(), 2) == 1.83
+
+    data = json.loads((PROFILES_BH / "fit_trace_barrier.json").read_text())
+    assert "--trace" in data["meta"]["command"] and data["meta"]["args"]["capacity"] == 125_000
+    table = {
+        (r["seeds"], r["adam"]): (
+            round(r["ms_per_step"], 3),
+            r["trip_kernels"],
+            r["trip_kernels_by_op"].get("copy", 0),
+        )
+        for r in data["rows"]
+    }
+    assert table == {
+        (1, "flat"): (0.164, 53, 1),
+        (1, "flat_barrier"): (0.158, 53, 0),
+        (8, "flat"): (0.552, 44, 2),
+        (8, "flat_barrier"): (0.479, 43, 0),
+    }
+    kernels = {
+        (r["seeds"], r["adam"]): {k["name"]: k["total_us"] for k in r["traced_kernels_per_step"]}
+        for r in data["rows"]
+    }
+    traced = {k: round(sum(v.values()), 1) for k, v in kernels.items()}
+    assert traced == {
+        (1, "flat"): 165.6,
+        (1, "flat_barrier"): 162.7,
+        (8, "flat"): 558.6,
+        (8, "flat_barrier"): 485.0,
+    }
+    plain, barrier = kernels[(8, "flat")], kernels[(8, "flat_barrier")]
+    named = ["loop_concatenate_fusion", "loop_select_fusion", "memcpy32_post"]
+    assert [round(plain[n], 1) for n in named] == [75.0, 47.9, 55.8]
+    assert [round(barrier[n], 1) for n in named] == [66.4, 38.2, 2.0]
+    # the products: every gemm kernel at 8 seeds with the barrier, 47% of the step
+    gemms = sum(v for n, v in barrier.items() if "gemm" in n)
+    assert (round(gemms, 1), round(gemms / traced[(8, "flat_barrier")], 2)) == (225.6, 0.47)
+    # by bytes (56 members x 128,448 float32 parameters = 28.8 MB an array): the select fusion
+    # that writes the parameters (reads moments and parameters, 4 arrays) runs at 3.0 TB/s; the
+    # "concatenation" moves 2 arrays if it only joins the gradient's leaves (0.87 TB/s) or 5 if
+    # it also writes both moments (2.17 TB/s): it is the moments' update, not a copy of its own
+    from mbpo_jax.dynamics import DynamicsEnsemble
+
+    shapes = jax.eval_shape(
+        DynamicsEnsemble(preset("hopper-vec50").ensemble, 11, 3).init, jax.random.key(0)
+    )
+    assert sum(x.size for x in jax.tree.leaves(shapes.params)) == 7 * 128_448
+    mb = 8 * 7 * 128_448 * 4 / 1e6
+    assert round(mb, 1) == 28.8
+    rate = {  # MB per us is TB/s
+        k: round(n * mb / barrier[name], 2)
+        for k, n, name in [
+            ("select", 4, "loop_select_fusion"),
+            ("concat alone", 2, "loop_concatenate_fusion"),
+            ("moments", 5, "loop_concatenate_fusion"),
+        ]
+    }
+    assert rate == {"select": 3.01, "concat alone": 0.87, "moments": 2.17}
+
+
 def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
     """RESULTS.md (session BB) quotes these result files; recompute its figures from them."""
     assert "H100" in (PROFILES_BB / "gpu.txt").read_text()

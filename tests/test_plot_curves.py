@@ -131,16 +131,18 @@ def _write_config(folder, config: MBPOConfig) -> None:
     (folder / "config.json").write_text(json.dumps({**config.to_dict(), "run": {"seeds": [0]}}))
 
 
-def _assert_ran(config: dict, quoted: MBPOConfig, critic_input: str = "shared") -> None:
+def _assert_ran(
+    config: dict, quoted: MBPOConfig, critic_input: str = "shared", moments_barrier: bool = False
+) -> None:
     """A committed run's config.json (less its "run" record) is `quoted` as it ran. Every run
-    committed so far fitted without the Adam moments' barrier, the default until session BG,
-    and all but session BG's ran the critics' shared first layer, the default until session
-    BF (a config either names such a field or, older than it, loads as it)."""
+    committed before session BH fitted without the Adam moments' barrier, the default until
+    session BG, and all before session BG ran the critics' shared first layer, the default
+    until session BF (a config either names such a field or, older than it, loads as it)."""
     ran = MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"})
     assert ran == dataclasses.replace(
         quoted,
         sac=dataclasses.replace(quoted.sac, critic_input=critic_input),
-        ensemble=dataclasses.replace(quoted.ensemble, moments_barrier=False),
+        ensemble=dataclasses.replace(quoted.ensemble, moments_barrier=moments_barrier),
     )
 
 
@@ -629,6 +631,89 @@ def test_session_bg_sac_bfloat16_seeds_4_to_7_give_the_quoted_figures():
     # below every float32 seed at 75k (2,903.6): four of the eight, and seven of bfloat16's nine
     assert [sum(x < min(f32) for x in r) for r in (sac, bf)] == [4, 7]
     assert [round(x, 1) for x in sorted(sac)[:4]] == [980.7, 1155.1, 1642.1, 2885.8]
+
+
+FLOAT32_SEEDS_4_TO_7_125K_RUN = "benchmarks/runs/hopper_vec50_seeds4to7_125k_h100_session_bh"
+
+
+def test_session_bh_float32_seeds_4_to_7_to_125k_give_the_quoted_figures(capsys):
+    """RESULTS.md (session BH): step 1 of "Still to run", seeds 4-7 of today's defaults (the
+    broadcast first layer, the moments' barrier) to 125k, set against session AZ's seeds 0-3."""
+    run, config = _committed_run(FLOAT32_SEEDS_4_TO_7_125K_RUN)
+    assert config["run"]["seeds"] == [4, 5, 6, 7]
+    quoted = override(preset("hopper-vec50"), EVALS)
+    assert config["ensemble"]["moments_barrier"] is True
+    assert config["sac"]["critic_input"] == "broadcast"
+    _assert_ran(config, quoted, critic_input="broadcast", moments_barrier=True)
+    assert quoted.ensemble.matmul_dtype == "float32" and quoted.ensemble.flat_adam
+    assert (config["run"]["versions"]["mujoco"], config["run"]["versions"]["jaxlib"]) == (
+        "4.1.0",
+        "0.11.2",
+    )
+    with open(os.path.join(run, "gpu.txt")) as f:
+        assert "H100" in f.read()
+    with open(os.path.join(run, "hopper_train.log")) as f:
+        log = f.read()
+    assert "compiled the epoch and the evaluation in 130.5s" in log
+    assert "mbpo-train: done in 1012.2s" in log
+    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+    assert [r["epoch"] for r in records] == list(range(1, 126))
+    assert {round(r["memory/peak_gib"], 2) for r in records} == {3.33}
+    args = [run, "--summary", "--evals", "--timing", "--fit-cost", "--labels", "r"]
+    assert plot_curves.main(args) == 0
+    out = capsys.readouterr().out
+    for row in [
+        "| r | 75000 | 3261.9, 1832.7, 3257.5, 2366.3 | 2679.6 +- 610.0 | 1000, 555, 1000, 731 |",
+        "| r | 100000 | 3304.9, 3285.3, 3228.8, 1851.0 | 2917.5 +- 616.4 | 1000, 1000, 1000, 532 |",
+        "| r | 125000 | 3223.9, 3372.7, 3311.7, 3437.0 | 3336.3 +- 78.6 | 1000, 1000, 1000, 1000 |",
+        "| r | 125 | 125000 | 130.5 | 840.8 | 34.7 | 1006.0 | 4.00 (18.4) | 9.02 (9.1) |",
+        "| r | 120 | 3.32 | 0.295 | 2.4 | 9.03 | 5.68 | 0.01 |",
+    ]:
+        assert row in out
+    # against session AZ's seeds 0-3 (the shared first layer, no barrier): 0.91x the epochs
+    assert round(_epoch_seconds(run) / _epoch_seconds(AZ_RUN), 3) == 0.909
+    # the first 75 epochs against session BF's run of the same seeds to 75k (shared, no barrier)
+    assert [round(_epoch_seconds(p, 75), 1) for p in (run, FLOAT32_SEEDS_4_TO_7_RUN)] == [
+        409.5,
+        447.8,
+    ]
+    # eight float32 seeds of 4-seed runs at 125k
+    eight = np.asarray(_returns_at([AZ_RUN, run], 125_000))
+    assert f"{eight.mean():.1f} +- {eight.std():.1f}" == "3357.9 +- 111.8"
+
+
+def test_session_bh_seeds_at_75k_and_the_rank_tests_with_them():
+    """RESULTS.md (session BH): the same seeds 4-7 under rounding-level changes, and the rank
+    tests of float32 against bfloat16 with session BH's seeds in place of session BF's."""
+    bh = _returns_at([FLOAT32_SEEDS_4_TO_7_125K_RUN], 75_000)
+    bf = _returns_at([FLOAT32_SEEDS_4_TO_7_RUN], 75_000)
+    # seeds 5 and 7 fall by 1,547 and 680 between the two runs, unresolved with four a side
+    assert [round(a - b, 1) for a, b in zip(bh, bf, strict=True)] == [-64.4, -1547.4, 16.5, -679.7]
+    assert round(float(mannwhitneyu(bh, bf, alternative="two-sided").pvalue), 3) == 0.343
+    base = [AZ_RUN, FLOAT32_50_ENV_RUN]
+    bf16 = {
+        75_000: [BF16_4_SEED_RUN, BFLOAT16_RUN, BF16_SEEDS_4_TO_7_RUN],
+        100_000: [BF16_4_SEED_RUN, BFLOAT16_RUN],
+        125_000: [BF16_4_SEED_RUN, BFLOAT16_RUN],
+    }
+    got = {}
+    for n, bf_runs in bf16.items():
+        f32, low = _returns_at([*base, FLOAT32_SEEDS_4_TO_7_125K_RUN], n), _returns_at(bf_runs, n)
+        test = mannwhitneyu(f32, low, alternative="two-sided")
+        got[n] = (len(f32), len(low), float(test.statistic), round(float(test.pvalue), 3))
+        got[n] += (round(float(np.mean(f32)), 1), round(float(np.mean(low)), 1))
+    assert got == {
+        75_000: (9, 9, 69.0, 0.013, 2997.5, 1811.6),
+        100_000: (9, 5, 23.0, 1.0, 3180.6, 3264.8),
+        125_000: (9, 5, 22.0, 1.0, 3377.2, 3395.0),
+    }
+    # both float32 runs of seeds 4-7 pooled: 13 float32 trajectories against bfloat16's nine
+    f32 = _returns_at([*base, FLOAT32_SEEDS_4_TO_7_RUN, FLOAT32_SEEDS_4_TO_7_125K_RUN], 75_000)
+    low = _returns_at(bf16[75_000], 75_000)
+    pooled = mannwhitneyu(f32, low, alternative="two-sided")
+    assert (float(pooled.statistic), round(float(pooled.pvalue), 3)) == (103.0, 0.003)
+    # no longer every float32 seed above 2,900 at 75k: two of thirteen below 2,600
+    assert sum(x < 2600 for x in f32) == 2
 
 
 def test_fit_steps_take_the_loops_own_count_where_recorded():
