@@ -1689,15 +1689,11 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         config, _, seeds, _ = train._resolve_config(train.build_parser().parse_args(args))
         assert config.physics == env["EXPECT_PHYSICS"], command
         configs.append((seeds, config))
-    (_, f32_125k), (_, bf16_125k) = configs
-    assert all(s == [4, 5, 6, 7] for s, _ in configs)
-    # step 1: today's defaults to 125k, where the default capacity is the run's 125k
-    assert f32_125k.total_steps == f32_125k.env_buffer_capacity == 125_000
-    assert (f32_125k.sac.matmul_dtype, f32_125k.ensemble.matmul_dtype) == ("float32", "float32")
-    assert f32_125k.ensemble.flat_adam and f32_125k.ensemble.moments_barrier
-    assert f32_125k.sac.critic_input == "broadcast"
-    # step 2: step 1's run with session BC's bfloat16 settings, its per-leaf Adam without the
-    # barrier included (the faster per-leaf step at 8 seeds, and the program session BC ran)
+    (bf16_seeds, bf16_125k), (eight_seeds, eight_50k) = configs
+    # step 1: session BH's float32 run of seeds 4-7 to 125k with session BC's bfloat16
+    # settings, its per-leaf Adam without the barrier included (the program session BC ran)
+    assert bf16_seeds == [4, 5, 6, 7]
+    _, bh = _committed_config("hopper_vec50_seeds4to7_125k_h100_session_bh")
     assert (
         dataclasses.replace(
             bf16_125k,
@@ -1706,81 +1702,34 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
                 bf16_125k.ensemble, matmul_dtype="float32", flat_adam=True, moments_barrier=True
             ),
         )
-        == f32_125k
+        == bh
     )
     assert bf16_125k.sac.matmul_dtype == bf16_125k.ensemble.matmul_dtype == "bfloat16"
     assert not (bf16_125k.ensemble.flat_adam or bf16_125k.ensemble.moments_barrier)
-    bc = json.loads(
-        (
-            ROOT / "benchmarks/runs/hopper_vec50_4seeds_bf16_125k_h100_session_bc/config.json"
-        ).read_text()
-    )
-    assert bc["ensemble"]["flat_adam"] is False and "moments_barrier" not in bc["ensemble"]
-
-
-def test_still_to_run_fit_trace_names_flags_that_fit_loop_parses():
-    """The list's fit-step trace parses as `fit_loop.py` arguments, traces flat Adam with and
-    without the barrier at 1 and 8 seeds under shared trips, and its cap fits a call."""
-    import re
-    import shlex
-
-    (span,) = [s for s in _still_to_run_spans() if "fit_loop.py" in s]
-    words = shlex.split(span)
-    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
-    inner = words[3].replace("\\$", "$")
-    (cap,) = [int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/fit_loop.py", inner)]
-    assert cap <= 570
-    a = (
-        _load("fit_loop")
-        .build_parser()
-        .parse_args(shlex.split(inner.split("benchmarks/fit_loop.py", 1)[1]))
-    )
-    assert a.seeds == [1, 8] and a.trips == ["shared"] and a.out.startswith("$RES/")
-    assert a.adam == ["flat", "flat_barrier"] and a.trace
-    # session BG's rows at 20,000 rows, so its timed steps are the baseline of the traced ones
-    bg = json.loads((PROFILES_BG / "fit_barrier.json").read_text())["meta"]["args"]
-    assert a.rows == [20_000] and (a.capacity, a.steps_per_trip) == (
-        bg["capacity"],
-        bg["steps_per_trip"],
+    raw, _ = _committed_config("hopper_vec50_4seeds_bf16_125k_h100_session_bc")
+    assert raw["ensemble"]["flat_adam"] is False and "moments_barrier" not in raw["ensemble"]
+    # step 2: session BC's 8-seed run to 50k (seeds 0-7) under today's defaults, which differ
+    # from the config it ran only in the broadcast first layer and the moments' barrier
+    assert eight_seeds == list(range(8)) and eight_50k.total_steps == 50_000
+    raw, bc = _committed_config("hopper_vec50_8seeds_50k_h100_session_bc")
+    assert raw["run"]["seeds"] == eight_seeds and "moments_barrier" not in raw["ensemble"]
+    assert (eight_50k.sac.critic_input, eight_50k.ensemble.moments_barrier) == ("broadcast", True)
+    assert (
+        dataclasses.replace(
+            eight_50k,
+            sac=dataclasses.replace(eight_50k.sac, critic_input="shared"),
+            ensemble=dataclasses.replace(eight_50k.ensemble, moments_barrier=False),
+        )
+        == bc
     )
 
 
-def test_still_to_run_epoch_step_names_a_preset_and_settings_that_resolve():
-    """The list's short step (whole epochs of today's defaults at 1 and 8 seeds) passes
-    `profile_epoch.py` a preset and settings that make a valid config, and its processes' caps
-    fit a call, so a typo cannot cost a device call."""
-    import re
-    import shlex
+def _committed_config(name: str) -> tuple[dict, object]:
+    """(config.json, the MBPOConfig it loads as) of a run under benchmarks/runs/."""
+    from mbpo_jax.config import MBPOConfig
 
-    from mbpo_jax.config import override, preset
-
-    (span,) = [s for s in _still_to_run_spans() if "profile_epoch.py" in s]
-    words = shlex.split(span)
-    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
-    inner = words[3].replace("\\$", "$")  # bash unescapes \$ in double quotes; shlex does not
-    seeds = re.search(r"^for s in ([\d ]+); do", inner).group(1).split()
-    assert seeds == ["1", "8"]
-    (cap,) = [
-        int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/profile_epoch.py", inner)
-    ]
-    assert cap * len(seeds) <= 570
-    args = shlex.split(inner.split("benchmarks/profile_epoch.py", 1)[1].split(";", 1)[0])
-    assert "--no-split" in args and "--out" in args and "$RES/" in args[args.index("--out") + 1]
-    name = args[args.index("--preset") + 1]
-    sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
-    cfg = override(preset(name), sets).validate()
-    # today's defaults: nothing but the shorter exploration, so the epochs are early ones
-    # and session BG's `e50_default` files, the same command before the barrier, compare
-    assert sets == ["init_exploration_steps=1000"] and cfg.num_envs == 50
-    assert (cfg.sac.critic_input, cfg.sac.matmul_dtype, cfg.ensemble.flat_adam) == (
-        "broadcast",
-        "float32",
-        True,
-    )
-    assert cfg.ensemble.moments_barrier
-    assert args[args.index("--out") + 1] == "$RES/e50_barrier_s$s.json"
-    (before,) = _rows(PROFILES_BG / "e50_default_s8.json")
-    assert before["overrides"] == sets and before["preset"] == name
+    raw = json.loads((ROOT / "benchmarks" / "runs" / name / "config.json").read_text())
+    return raw, MBPOConfig.from_dict({k: v for k, v in raw.items() if k != "run"})
 
 
 def test_precision_fit_collects_the_environments_transitions():
