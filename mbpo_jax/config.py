@@ -45,6 +45,10 @@ class MBPOConfig:
             only) or "independent" (an independent uniform draw per sample, MBPO's code, which
             evaluates every elite on every sample). Both give each sample a uniformly random
             elite; "stratified" costs 1/B of the network passes and activation memory.
+        compact_fits: with several seeds, each model fit narrows its seed vmap as the seeds'
+            fits stop (`model_fit.fit_seeds`: widths S, S/2, ..., 1), so the slowest seed's
+            last epochs do not cost every seed's; the same results, more to compile. Off
+            until the card has timed it.
     Numbers:
         real_ratio: share of each SAC batch drawn from D_env (the rest from D_model).
         rollout_schedule: (start epoch, end epoch, min k, max k), truncated linear in the epoch.
@@ -69,6 +73,7 @@ class MBPOConfig:
     eval_every: int = 1
     physics: str = "faithful"
     rollout_elites: str = "stratified"
+    compact_fits: bool = False
     real_ratio: float = 0.05
     rollout_schedule: tuple[int, int, int, int] = (20, 150, 1, 15)
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)

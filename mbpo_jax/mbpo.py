@@ -35,7 +35,7 @@ from brax.envs.base import Env, State
 from flax import struct
 
 import envs
-from mbpo_jax import replay
+from mbpo_jax import model_fit, replay
 from mbpo_jax.config import ROLLOUT_ELITES, MBPOConfig
 from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleState
 from mbpo_jax.evaluation import Episodes, run_episodes
@@ -177,6 +177,22 @@ class MBPO:
         s, fit_metrics = self._fit(s, key_fit)
         s, roll_metrics = self._rollout(s, k, key_roll)
         return s.replace(key=key), {**fit_metrics, **roll_metrics}
+
+    def _model_phase_seeds(self, seeds: SeedState, k: jax.Array) -> tuple[SeedState, Metrics]:
+        """`_model_phase` for every seed ([S, ...]): vmapped, or with `compact_fits` the fits
+        of all seeds in one `model_fit.fit_seeds` (the keys split as `_model_phase` splits
+        them, so both give the same results)."""
+        if not self.config.compact_fits:
+            return jax.vmap(self._model_phase, in_axes=(0, None), axis_name=SEED_AXIS)(seeds, k)
+        keys = jax.vmap(lambda key: jax.random.split(key, 3))(seeds.key)
+        model_states, fit_metrics = model_fit.fit_seeds(
+            self.model, seeds.model, seeds.env_buffer, keys[:, 1]
+        )
+        fit_metrics = {f"model/{n}": v for n, v in fit_metrics.items()}
+        fit_metrics = jax.vmap(lambda m: {n: _scalar(v) for n, v in m.items()})(fit_metrics)
+        seeds = seeds.replace(model=model_states)
+        seeds, roll_metrics = jax.vmap(self._rollout, in_axes=(0, None, 0))(seeds, k, keys[:, 2])
+        return seeds.replace(key=keys[:, 0]), {**fit_metrics, **roll_metrics}
 
     def _fit(self, s: SeedState, key: jax.Array) -> tuple[SeedState, Metrics]:
         model_state, fit_metrics = self.model.fit(s.model, s.env_buffer, key, SEED_AXIS)
@@ -368,7 +384,6 @@ class MBPO:
         the epoch's chunks.
         """
         cfg = self.config
-        vmap_seeds = functools.partial(jax.vmap, in_axes=(0, None), axis_name=SEED_AXIS)
 
         def step_fn(carry, _):
             seeds, step = carry
@@ -377,7 +392,7 @@ class MBPO:
             learned = transitions - cfg.init_exploration_steps
             fit_now = (~explore) & (learned % cfg.model_train_freq == 0)
             k = rollout_length(cfg.rollout_schedule, learned // cfg.steps_per_epoch)
-            seeds, model_m = _cond(fit_now, vmap_seeds(self._model_phase), seeds, k)
+            seeds, model_m = _cond(fit_now, self._model_phase_seeds, seeds, k)
             seeds, env_m = self._env_phase(seeds, explore)
             seeds, sac_m = _cond(~explore, jax.vmap(self._sac_phase), seeds)
             flags = {"fit": fit_now.astype(jnp.float32), "learn": (~explore).astype(jnp.float32)}
@@ -426,7 +441,6 @@ class MBPO:
             lambda s: jax.lax.scan(lambda s, _: learn_step(s), s, None, length=1), state.seeds
         )
         sac_zeros = jax.tree.map(lambda x: jnp.zeros((chunk, *x.shape[1:]), x.dtype), sac_shape)
-        model_phase = jax.vmap(self._model_phase, in_axes=(0, None), axis_name=SEED_AXIS)
 
         def chunk_fn(carry, _):
             seeds, step = carry
@@ -435,7 +449,7 @@ class MBPO:
             learned = transitions - cfg.init_exploration_steps
             k = rollout_length(cfg.rollout_schedule, learned // cfg.steps_per_epoch)
             # learning chunks start on a fit (Algorithm 2 line 3), as the per-step loop does
-            seeds, model_m = _cond(~explore, model_phase, seeds, k)
+            seeds, model_m = _cond(~explore, self._model_phase_seeds, seeds, k)
             fixed = {"model_buffer": seeds.model_buffer, "model": seeds.model}
             light = seeds.replace(model_buffer=None, model=None)
             light, (env_m, sac_m) = jax.lax.cond(explore, explore_steps, learn_steps, light, fixed)

@@ -13,8 +13,9 @@ calls `fit` here, and the benchmarks call `sgd_step` (the fit's inner step) dire
 
 from __future__ import annotations
 
+import functools
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -146,6 +147,223 @@ def sgd_step(
 # ----------------------------------------------------------------- fit
 
 
+class _FitData(NamedTuple):
+    """One seed's read-only inputs to the fit's epochs (capacity C, holdout slots H)."""
+
+    xn: jax.Array  # [C, I] normalised inputs
+    yn: jax.Array  # [C, T] normalised targets
+    pool: jax.Array  # int32 [M, C] each member's training rows
+    n_train: jax.Array  # int32 scalar
+    n_batches: jax.Array  # int32 scalar, ceil(n_train / batch_size)
+    n_trips: jax.Array  # int32 scalar, this seed's own trips of `steps_per_trip` minibatches
+    xh: jax.Array  # [H', I] holdout inputs, H' = H padded to whole chunks
+    yh: jax.Array  # [H', T]
+    hold_count: jax.Array  # int32 scalar, valid holdout rows
+    n_hold: jax.Array  # int32 scalar
+    in_stats: normalizer.NormalizerState
+    tgt_stats: normalizer.NormalizerState
+
+
+class _FitCarry(NamedTuple):
+    """The epoch loop's state (Step 4 of `fit`); member arrays are [M, ...]."""
+
+    epoch: jax.Array
+    key: PRNGKey
+    params: Params
+    opt_state: optax.OptState
+    best: Params
+    best_mse: jax.Array
+    active: jax.Array
+    since: jax.Array
+    loss: jax.Array
+    m_epochs: jax.Array
+
+
+def _prepare(
+    model: DynamicsEnsemble,
+    state: EnsembleState,
+    buffer: ReplayBuffer,
+    key: PRNGKey,
+    axis_name: str | None,
+) -> tuple[_FitData, _FitCarry]:
+    """Steps 1-2 of `fit` (split, normalisers, index pools) and the epoch loop's first carry."""
+    c = model.config
+    m_count = c.num_members
+    cap = buffer.capacity
+    if cap >= 2**30:
+        raise ValueError(f"fit needs a buffer capacity below 2**30 rows, got {cap}")
+    size = jnp.asarray(buffer.size, jnp.int32)
+    data = buffer.data
+    x = model.inputs(data.obs, data.action)  # [C, I]
+    y = model.targets(data.obs, data.reward, data.next_obs)  # [C, T]
+    k_split, k_boot, k_loop = jax.random.split(key, 3)
+    rows = jnp.arange(cap, dtype=jnp.int32)
+
+    # 1. Holdout split (MBPO: min(int(n * ratio), 5000) rows, fresh every fit).
+    perm = _masked_permutation(k_split, size, cap)
+    n_hold = jnp.minimum(
+        jnp.floor(size.astype(jnp.float32) * c.holdout_ratio).astype(jnp.int32),
+        c.max_holdout,
+    )
+    n_train = size - n_hold
+    train_valid = rows < n_train
+    train_idx = jnp.take(perm, n_hold + rows, mode="clip")  # [C], valid where train_valid
+    scatter_at = jnp.where(train_valid, train_idx, cap)  # out of range -> dropped
+    train_mask = jnp.zeros((cap,), bool).at[scatter_at].set(True, mode="drop")
+
+    # 2. Normalisers on the training split (MBPO fits its scaler on the train inputs).
+    in_stats = normalizer.fit(x, mask=train_mask)
+    tgt_stats = normalizer.fit(y, mask=train_mask)
+    xn = normalizer.normalize(in_stats, x)
+    yn = normalizer.normalize(tgt_stats, y)
+
+    h_rows = holdout_rows(model, cap)
+    hold_idx = perm[:h_rows]  # training rows when n_hold == 0
+    hold_count = jnp.where(n_hold > 0, n_hold, jnp.minimum(n_train, h_rows))
+    chunk = min(c.holdout_chunk, h_rows)
+    if chunk:  # padded to whole chunks; the pad rows are never counted
+        hold_idx = jnp.pad(hold_idx, (0, -h_rows % chunk))
+
+    # Per-member index pools: the training rows, or a bootstrap resample of them.
+    if c.bootstrap:
+        draw = jax.random.randint(k_boot, (m_count, cap), 0, jnp.maximum(n_train, 1))
+        pool = train_idx[draw]
+    else:
+        pool = jnp.broadcast_to(train_idx, (m_count, cap))
+    n_batches = (n_train + c.batch_size - 1) // c.batch_size
+    d = _FitData(
+        xn=xn,
+        yn=yn,
+        pool=pool,
+        n_train=n_train,
+        n_batches=n_batches,
+        n_trips=(n_batches + c.steps_per_trip - 1) // c.steps_per_trip,
+        xh=xn[hold_idx],
+        yh=yn[hold_idx],
+        hold_count=hold_count,
+        n_hold=n_hold,
+        in_stats=in_stats,
+        tgt_stats=tgt_stats,
+    )
+    carry = _FitCarry(
+        epoch=jnp.int32(0),
+        key=k_loop,
+        params=state.params,
+        opt_state=state.opt_state,
+        best=state.params,
+        best_mse=_hold_mse(model, d, state.params, axis_name),
+        active=jnp.ones((m_count,), bool),
+        since=jnp.zeros((m_count,), jnp.int32),
+        loss=jnp.zeros((m_count,), jnp.float32),
+        m_epochs=jnp.zeros((m_count,), jnp.int32),
+    )
+    return d, carry
+
+
+def _hold_mse(
+    model: DynamicsEnsemble, d: _FitData, params: Params, axis_name: str | None
+) -> jax.Array:
+    chunk = min(model.config.holdout_chunk, d.xh.shape[0])
+    return holdout_mse(model, params, d.xh, d.yh, d.hold_count, chunk, axis_name)
+
+
+def _shared_trips(d: _FitData, axis_name: str | None) -> jax.Array:
+    """The minibatch loop's trip count: the seed's own, or the largest over `axis_name`."""
+    return d.n_trips if axis_name is None else jax.lax.pmax(d.n_trips, axis_name)
+
+
+def _running(model: DynamicsEnsemble, carry: _FitCarry) -> jax.Array:
+    """bool [...]: the epoch loop goes on (Step 4 of `fit`) for a carry with any leading axes."""
+    return (carry.epoch < model.config.max_epochs) & jnp.any(carry.active, axis=-1)
+
+
+def _epoch(
+    model: DynamicsEnsemble, d: _FitData, carry: _FitCarry, axis_name: str | None
+) -> _FitCarry:
+    """Steps 3-4 of `fit` for one epoch: minibatch steps, holdout MSE, snapshots, stopping."""
+    c = model.config
+    m_count, bs, spt = c.num_members, c.batch_size, c.steps_per_trip
+    n_pos = jnp.maximum(d.n_train, 1)
+    n_trips = _shared_trips(d, axis_name)
+    key, k = jax.random.split(carry.key)
+    active = carry.active
+    # Per-member epoch orders (mbpo_jax/shuffle.py): the affine bijection j -> (a j + b)
+    # mod n_train over the pool, a fresh (a, b) per member and epoch, so no epoch sorts the
+    # capacity. The pool is already in uniform random order: `train_idx` comes from the
+    # holdout split's uniform permutation, a bootstrap pool is i.i.d. draws from it.
+    base, offsets, stride = shuffle.affine_orders(k, d.n_train, (m_count,), bs, d.pool.shape[1] + 1)
+
+    def step(inner, b):
+        params, opt_state, loss_sum, base = inner
+        start = b * bs
+        pos = (base[:, None] + offsets) % n_pos  # [M, bs]
+        bidx = jnp.take_along_axis(d.pool, pos, axis=1)  # [M, bs]
+        w = ((start + jnp.arange(bs)) < d.n_train).astype(jnp.float32)
+        real = b < d.n_batches  # steps past the epoch's last minibatch change nothing
+        params, opt_state, loss = sgd_step(
+            model, params, opt_state, active & real, d.xn[bidx], d.yn[bidx], w
+        )
+        inner = (params, opt_state, loss_sum + jnp.where(real, loss, 0.0))
+        return (*inner, (base + stride) % n_pos), None
+
+    def body(trip_carry):
+        t, *inner = trip_carry
+        inner, _ = jax.lax.scan(step, tuple(inner), t * spt + jnp.arange(spt))
+        return t + 1, *inner
+
+    init = (jnp.int32(0), carry.params, carry.opt_state, jnp.zeros((m_count,), jnp.float32), base)
+    _, params, opt_state, loss_sum, _ = jax.lax.while_loop(lambda t: t[0] < n_trips, body, init)
+    epoch_loss = loss_sum / jnp.maximum(d.n_batches, 1).astype(jnp.float32)
+    loss = jnp.where(active, epoch_loss, carry.loss)
+    m_epochs = carry.m_epochs + active.astype(jnp.int32)
+    mse = _hold_mse(model, d, params, axis_name)
+    # MBPO `_save_best`: relative improvement (best - mse) / best > threshold.
+    improved = active & ((carry.best_mse - mse) > c.improvement_threshold * carry.best_mse)
+    since = jnp.where(improved, 0, carry.since + active.astype(jnp.int32))
+    return _FitCarry(
+        epoch=carry.epoch + 1,
+        key=key,
+        params=params,
+        opt_state=opt_state,
+        best=_select_members(improved, params, carry.best),
+        best_mse=jnp.where(improved, mse, carry.best_mse),
+        active=active & (since < c.patience),
+        since=since,
+        loss=loss,
+        m_epochs=m_epochs,
+    )
+
+
+def _finish(
+    model: DynamicsEnsemble,
+    state: EnsembleState,
+    d: _FitData,
+    carry: _FitCarry,
+    loop_steps: jax.Array,
+) -> tuple[EnsembleState, dict[str, jax.Array]]:
+    """Step 5 of `fit`: the snapshots restored, elites by holdout MSE, the metrics."""
+    elites = jnp.argsort(carry.best_mse)[: model.config.num_elites].astype(jnp.int32)
+    new_state = state.replace(
+        params=carry.best,
+        opt_state=carry.opt_state,
+        input_stats=d.in_stats,
+        target_stats=d.tgt_stats,
+        elites=elites,
+        holdout_mse=carry.best_mse,
+    )
+    metrics = {
+        "train_loss": jnp.mean(carry.loss),
+        "train_loss_per_member": carry.loss,
+        "holdout_mse": carry.best_mse,
+        "epochs": carry.epoch,
+        "member_epochs": carry.m_epochs,
+        "loop_steps": loop_steps,
+        "num_train": d.n_train,
+        "num_holdout": d.n_hold,
+    }
+    return new_state, metrics
+
+
 def fit(
     model: DynamicsEnsemble,
     state: EnsembleState,
@@ -209,148 +427,83 @@ def fit(
               epochs set the work (the epoch loop runs until every seed has stopped);
           num_train, num_holdout: int32 scalars.
     """
-    c = model.config
-    m_count, bs = c.num_members, c.batch_size
-    cap = buffer.capacity
-    if cap >= 2**30:
-        raise ValueError(f"fit needs a buffer capacity below 2**30 rows, got {cap}")
-    size = jnp.asarray(buffer.size, jnp.int32)
-    data = buffer.data
-    x = model.inputs(data.obs, data.action)  # [C, I]
-    y = model.targets(data.obs, data.reward, data.next_obs)  # [C, T]
-    k_split, k_boot, k_loop = jax.random.split(key, 3)
-    rows = jnp.arange(cap, dtype=jnp.int32)
-
-    # 1. Holdout split (MBPO: min(int(n * ratio), 5000) rows, fresh every fit).
-    perm = _masked_permutation(k_split, size, cap)
-    n_hold = jnp.minimum(
-        jnp.floor(size.astype(jnp.float32) * c.holdout_ratio).astype(jnp.int32),
-        c.max_holdout,
+    d, carry = _prepare(model, state, buffer, key, axis_name)
+    carry = jax.lax.while_loop(
+        lambda c: _running(model, c), lambda c: _epoch(model, d, c, axis_name), carry
     )
-    n_train = size - n_hold
-    train_valid = rows < n_train
-    train_idx = jnp.take(perm, n_hold + rows, mode="clip")  # [C], valid where train_valid
-    scatter_at = jnp.where(train_valid, train_idx, cap)  # out of range -> dropped
-    train_mask = jnp.zeros((cap,), bool).at[scatter_at].set(True, mode="drop")
-
-    # 2. Normalisers on the training split (MBPO fits its scaler on the train inputs).
-    in_stats = normalizer.fit(x, mask=train_mask)
-    tgt_stats = normalizer.fit(y, mask=train_mask)
-    xn = normalizer.normalize(in_stats, x)
-    yn = normalizer.normalize(tgt_stats, y)
-
-    h_rows = holdout_rows(model, cap)
-    hold_idx = perm[:h_rows]  # training rows when n_hold == 0
-    hold_count = jnp.where(n_hold > 0, n_hold, jnp.minimum(n_train, h_rows))
-    chunk = min(c.holdout_chunk, h_rows)
-    if chunk:  # padded to whole chunks; the pad rows are never counted
-        hold_idx = jnp.pad(hold_idx, (0, -h_rows % chunk))
-    xh, yh = xn[hold_idx], yn[hold_idx]
-
-    def hold_mse(params):
-        return holdout_mse(model, params, xh, yh, hold_count, chunk, axis_name)
-
-    # Per-member index pools: the training rows, or a bootstrap resample of them.
-    if c.bootstrap:
-        draw = jax.random.randint(k_boot, (m_count, cap), 0, jnp.maximum(n_train, 1))
-        pool = train_idx[draw]
-    else:
-        pool = jnp.broadcast_to(train_idx, (m_count, cap))
-    n_batches = (n_train + bs - 1) // bs
-
-    # Per-member epoch orders (mbpo_jax/shuffle.py): the affine bijection j -> (a j + b)
-    # mod n_train over the pool, a fresh (a, b) per member and epoch, so no epoch sorts the
-    # capacity. The pool is already in uniform random order: `train_idx` comes from the
-    # holdout split's uniform permutation, a bootstrap pool is i.i.d. draws from it.
-    n_pos = jnp.maximum(n_train, 1)
-
-    spt = c.steps_per_trip
-    n_trips = (n_batches + spt - 1) // spt
-    if axis_name is not None:
-        n_trips = jax.lax.pmax(n_trips, axis_name)
-
-    def run_epoch(params, opt_state, active, k):
-        base, offsets, stride = shuffle.affine_orders(k, n_train, (m_count,), bs, cap + 1)
-
-        def step(carry, b):
-            params, opt_state, loss_sum, base = carry
-            start = b * bs
-            pos = (base[:, None] + offsets) % n_pos  # [M, bs]
-            bidx = jnp.take_along_axis(pool, pos, axis=1)  # [M, bs]
-            w = ((start + jnp.arange(bs)) < n_train).astype(jnp.float32)
-            real = b < n_batches  # steps past the epoch's last minibatch change nothing
-            params, opt_state, loss = sgd_step(
-                model, params, opt_state, active & real, xn[bidx], yn[bidx], w
-            )
-            carry = (params, opt_state, loss_sum + jnp.where(real, loss, 0.0))
-            return (*carry, (base + stride) % n_pos), None
-
-        def cond(carry):
-            return carry[0] < n_trips
-
-        def body(carry):
-            t, *inner = carry
-            inner, _ = jax.lax.scan(step, tuple(inner), t * spt + jnp.arange(spt))
-            return t + 1, *inner
-
-        init = (jnp.int32(0), params, opt_state, jnp.zeros((m_count,), jnp.float32), base)
-        _, params, opt_state, loss_sum, _ = jax.lax.while_loop(cond, body, init)
-        return params, opt_state, loss_sum / jnp.maximum(n_batches, 1).astype(jnp.float32)
-
-    def cond(carry):
-        epoch, active = carry[0], carry[6]
-        return (epoch < c.max_epochs) & jnp.any(active)
-
-    def body(carry):
-        epoch, key, params, opt_state, best, best_mse, active, since, loss, m_epochs = carry
-        key, k = jax.random.split(key)
-        params, opt_state, epoch_loss = run_epoch(params, opt_state, active, k)
-        loss = jnp.where(active, epoch_loss, loss)
-        m_epochs = m_epochs + active.astype(jnp.int32)
-        mse = hold_mse(params)
-        # MBPO `_save_best`: relative improvement (best - mse) / best > threshold.
-        improved = active & ((best_mse - mse) > c.improvement_threshold * best_mse)
-        best = _select_members(improved, params, best)
-        best_mse = jnp.where(improved, mse, best_mse)
-        since = jnp.where(improved, 0, since + active.astype(jnp.int32))
-        active = active & (since < c.patience)
-        return epoch + 1, key, params, opt_state, best, best_mse, active, since, loss, m_epochs
-
-    init_mse = hold_mse(state.params)
-    carry = (
-        jnp.int32(0),
-        k_loop,
-        state.params,
-        state.opt_state,
-        state.params,
-        init_mse,
-        jnp.ones((m_count,), bool),
-        jnp.zeros((m_count,), jnp.int32),
-        jnp.zeros((m_count,), jnp.float32),
-        jnp.zeros((m_count,), jnp.int32),
-    )
-    epoch, _, _, opt_state, best, best_mse, _, _, loss, m_epochs = jax.lax.while_loop(
-        cond, body, carry
-    )
-    elites = jnp.argsort(best_mse)[: c.num_elites].astype(jnp.int32)
     # under the seed vmap the epoch loop's predicate is per seed, so it runs the most epochs
-    loop_epochs = epoch if axis_name is None else jax.lax.pmax(epoch, axis_name)
-    new_state = state.replace(
-        params=best,
-        opt_state=opt_state,
-        input_stats=in_stats,
-        target_stats=tgt_stats,
-        elites=elites,
-        holdout_mse=best_mse,
-    )
-    metrics = {
-        "train_loss": jnp.mean(loss),
-        "train_loss_per_member": loss,
-        "holdout_mse": best_mse,
-        "epochs": epoch,
-        "member_epochs": m_epochs,
-        "loop_steps": loop_epochs * n_trips * spt,
-        "num_train": n_train,
-        "num_holdout": n_hold,
-    }
-    return new_state, metrics
+    loop_epochs = carry.epoch if axis_name is None else jax.lax.pmax(carry.epoch, axis_name)
+    loop_steps = loop_epochs * _shared_trips(d, axis_name) * model.config.steps_per_trip
+    return _finish(model, state, d, carry, loop_steps)
+
+
+def _take(tree: Any, order: jax.Array | None, width: int) -> Any:
+    """The seeds order[:width] of a tree stacked over seeds (all of them for order None)."""
+    return tree if order is None else jax.tree.map(lambda x: x[order[:width]], tree)
+
+
+def _put(tree: Any, order: jax.Array | None, width: int, sub: Any) -> Any:
+    """`tree` with the seeds order[:width] replaced by `sub` (`_take`'s inverse)."""
+    if order is None:
+        return sub
+    return jax.tree.map(lambda a, b: a.at[order[:width]].set(b), tree, sub)
+
+
+def fit_seeds(
+    model: DynamicsEnsemble,
+    states: EnsembleState,
+    buffers: ReplayBuffer,
+    keys: PRNGKey,
+) -> tuple[EnsembleState, dict[str, jax.Array]]:
+    """`fit` for S seeds at once (leading axis S on every argument), narrowing as they stop.
+
+    Under a plain seed vmap every seed's fit runs until the slowest seed's has stopped, each
+    epoch at the cost of all S seeds (on an H100 the vmapped fits of 8 seeds ran 2.26x the
+    steps of one seed's, benchmarks/RESULTS.md, session BH). Here the epochs run in phases of
+    widths S, ceil(S / 2), ..., 1: each phase vmaps the epoch over that many seeds, the ones
+    still training gathered first, until no more than the next width still train; then their
+    carries go back and the next, narrower phase takes over. A seed that has stopped is left
+    as it is. Every seed takes the epochs it takes alone, so the results are those of
+    `jax.vmap(fit, axis_name=...)` up to the rounding of batched products of other widths;
+    the phases' loops add programs to compile (one per width).
+
+    Args:
+        model: the DynamicsEnsemble.
+        states: EnsembleState stacked over [S].
+        buffers: ReplayBuffer stacked over [S] (one capacity).
+        keys: [S] PRNG keys.
+
+    Returns:
+        (new states, metrics) stacked over [S], as `fit` returns them; `loop_steps` is the
+        minibatch steps of every phase together, whatever their width (the same for each
+        seed).
+    """
+    axis = "fit_seeds"
+    vmap_seeds = functools.partial(jax.vmap, axis_name=axis)
+    d, carry = vmap_seeds(lambda s, b, k: _prepare(model, s, b, k, axis))(states, buffers, keys)
+    num_seeds = keys.shape[0]
+    widths = [num_seeds]
+    while widths[-1] > 1:
+        widths.append((widths[-1] + 1) // 2)
+    epoch_fn = vmap_seeds(lambda dd, cc: _epoch(model, dd, cc, axis))
+    steps = jnp.int32(0)
+    for width, after in zip(widths, [*widths[1:], 0], strict=True):
+        # the seeds still training first (at most `width` are, past the first phase)
+        idx = None if width == num_seeds else jnp.argsort(~_running(model, carry), stable=True)
+        sub_d, sub_c = _take(d, idx, width), _take(carry, idx, width)
+
+        def cond(loop, after=after):
+            return jnp.sum(_running(model, loop[0])) > after
+
+        def body(loop, sub_d=sub_d):
+            c, n = loop
+            running = _running(model, c)
+            new = epoch_fn(sub_d, c)
+            keep = lambda a, b: jnp.where(running.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+            return jax.tree.map(keep, new, c), n + 1
+
+        sub_c, epochs = jax.lax.while_loop(cond, body, (sub_c, jnp.int32(0)))
+        steps = steps + epochs * jnp.max(sub_d.n_trips) * model.config.steps_per_trip
+        carry = _put(carry, idx, width, sub_c)
+    loop_steps = jnp.broadcast_to(steps, (num_seeds,))
+    return jax.vmap(lambda s, dd, cc, n: _finish(model, s, dd, cc, n))(states, d, carry, loop_steps)

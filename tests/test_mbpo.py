@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mbpo_jax import checkpoint
-from mbpo_jax.config import preset
+from mbpo_jax.config import override, preset
 from mbpo_jax.mbpo import MBPO, commit
 
 EPOCHS = 8
@@ -274,6 +274,32 @@ def test_moments_barrier_runs_the_same_epochs(run):
     ]
     assert copies[1] < copies[0], copies
     np.testing.assert_array_equal(m["model/fits"], metrics[1]["model/fits"])
+
+
+def test_compact_fits_give_the_model_phase_of_the_seed_vmap():
+    """`MBPOConfig.compact_fits`: the seeds' fits in `model_fit.fit_seeds` (widths 3, 2, 1),
+    then their rollouts, give every seed the model phase of the plain seed vmap, up to
+    rounding. Patience 2 and a cap of 200 epochs stop the three seeds' fits apart. (Whole
+    learning epochs drift apart from that rounding through SAC and the env steps, as any two
+    programs' do, `_assert_same_run`.)"""
+    cfg = override(preset("point_mass"), ["ensemble.patience=2", "ensemble.max_epochs=200"])
+    plain = MBPO(cfg.validate())
+    compact = MBPO(dataclasses.replace(cfg, compact_fits=True).validate())
+    state, _ = plain.train_epoch(plain.init(seeds=[0, 1, 2]))  # exploration: D_env filled
+    k = jnp.int32(1)
+    (want, ref), (got, m) = (
+        jax.jit(a._model_phase_seeds)(state.seeds, k) for a in (plain, compact)
+    )
+    ref, m = jax.device_get((ref, m))
+    assert sorted(m) == sorted(ref)
+    np.testing.assert_array_equal(m["model/epochs"], [93, 168, 112])
+    for name in ("model/epochs", "model/member_epochs", "model/num_train", "model/loop_steps"):
+        np.testing.assert_array_equal(m[name], ref[name], err_msg=name)
+    # seen: 1.2e-3 on one Adam moment of the 168-epoch seed, 3e-6 on a rollout
+    _assert_same_run(got, want, tol=5e-3)
+    # and the whole epoch compiles and runs with it
+    state, m = compact.train_epoch(state)
+    assert np.isfinite(np.asarray(m["model/holdout_mse"])).all()
 
 
 def _conds_in_loop_bodies(jaxpr, length, found=None):

@@ -358,6 +358,58 @@ def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone(while_predicates):
     assert predicates(model.fit) == [(2,)] * 4
 
 
+def test_fit_seeds_narrowing_as_seeds_stop_fits_each_seed_as_the_seed_vmap_does(
+    while_predicates,
+):
+    """`model_fit.fit_seeds`: 5 seeds of different data sizes (widths 5, 3, 2, 1), which stop
+    after different numbers of epochs, each fit as under the plain seed vmap (and so alone),
+    with no batched loop predicate: the epoch loops run per phase, not per seed."""
+    from mbpo_jax import model_fit
+
+    # patience 1 and a high cap, so the seeds' fits stop after different numbers of epochs
+    cfg = dataclasses.replace(TINY_CFG, max_epochs=200, patience=1)
+    model = DynamicsEnsemble(cfg, 2, 1)
+    sizes = [200, 120, 256, 90, 160]
+    keys = jax.random.split(jax.random.PRNGKey(0), len(sizes))
+    states = jax.vmap(model.init)(keys)
+    bufs = jax.tree.map(lambda *x: jnp.stack(x), *[_tiny_buffer(n) for n in sizes])
+    fit_keys = jax.random.split(jax.random.key(11), len(sizes))
+
+    def shared(state, buf, key):
+        return model.fit(state, buf, key, axis_name="s")
+
+    ref, ref_m = jax.jit(jax.vmap(shared, axis_name="s"))(states, bufs, fit_keys)
+    got, m = jax.jit(functools.partial(model_fit.fit_seeds, model))(states, bufs, fit_keys)
+    epochs = m["epochs"].tolist()
+    assert epochs == ref_m["epochs"].tolist()
+    assert sorted(epochs) == [44, 50, 72, 74, 95]  # every seed stops on its own, apart
+    np.testing.assert_array_equal(m["member_epochs"], ref_m["member_epochs"])
+    chex.assert_trees_all_close(got, ref, atol=1e-5)
+    for name in ("train_loss_per_member", "holdout_mse"):
+        np.testing.assert_allclose(m[name], ref_m[name], rtol=1e-5)
+    np.testing.assert_array_equal(m["num_train"], ref_m["num_train"])
+    # each phase runs its seeds' largest minibatch count: widths 5, 3, 2, 1 over epochs 50,
+    # 22, 2 and 21, while the plain vmap runs the 95 epochs at the 15 minibatches of the
+    # largest seed (a phase's seeds: those still training, then stopped ones by index)
+    batches = [-(-int(n) // cfg.batch_size) for n in m["num_train"]]
+    assert (batches, epochs) == ([11, 6, 15, 5, 9], [50, 95, 44, 74, 72])
+    steps, done, order = 0, 0, np.arange(len(sizes))
+    for width, after in [(5, 3), (3, 2), (2, 1), (1, 0)]:
+        running = np.asarray(epochs) > done
+        seeds = order[np.argsort(~running, kind="stable")][:width]
+        end = sorted(epochs, reverse=True)[after]
+        steps += (end - done) * max(batches[i] for i in seeds)
+        done = end
+    assert steps == 50 * 15 + 22 * 9 + 2 * 6 + 21 * 6 == 1086
+    assert m["loop_steps"].tolist() == [steps] * 5
+    assert ref_m["loop_steps"].tolist() == [95 * 15] * 5
+    jaxpr = jax.make_jaxpr(functools.partial(model_fit.fit_seeds, model))(states, bufs, fit_keys)
+    predicates = while_predicates(jaxpr.jaxpr)
+    assert predicates and set(predicates) == {()}
+    # one epoch loop a phase (widths 5, 3, 2, 1), each holding the minibatch and holdout loops
+    assert len(predicates) == 1 + 4 * 3, predicates
+
+
 def test_jit_and_non_jit_agree():
     t = _tiny()
     model = t["model"]
