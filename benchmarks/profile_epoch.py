@@ -103,7 +103,8 @@ def combine(paths: list[str]) -> dict:
 
     Model: epoch_s = fixed[row] + c[fit] * fit_steps, with one fixed part per result row and
     one cost per fit minibatch step for each fit program: rows with the same `XLA_FLAGS`,
-    seed count and ensemble configuration share it. Epochs without a fit are left out.
+    seed count, ensemble configuration and `compact_fits` share it (with `compact_fits` a
+    step is a loop step at whatever width its phase runs, so its cost is an average). Epochs without a fit are left out.
 
     Returns:
         {"rows": [{"label", "epochs", "fixed_s", "fit"}], "ms_per_fit_step": {fit: ms},
@@ -128,10 +129,10 @@ def combine(paths: list[str]) -> dict:
         for row in rows:
             cfg = override(preset(meta["args"]["preset"]), row["overrides"])
             labels.append(f"{path}: S={row['seeds']} {' '.join(row['overrides'])}".strip())
-            ens = [o for o in row["overrides"] if o.startswith("ensemble.")]
+            ens = [o for o in row["overrides"] if o.startswith(("ensemble.", "compact_fits"))]
             fit = f"XLA_FLAGS='{meta.get('xla_flags', '')}' S={row['seeds']} {' '.join(ens)}"
-            # the ensemble config itself decides the program; the name only labels it
-            row_fit.append((fit.strip(), repr(cfg.ensemble)))
+            # the ensemble config and `compact_fits` decide the program; the name only labels it
+            row_fit.append((fit.strip(), repr(cfg.ensemble), cfg.compact_fits))
             for t, steps in zip(row["epoch_s_all"], _row_fit_steps(cfg, row), strict=True):
                 if steps is not None:
                     design.append((len(labels) - 1, steps))

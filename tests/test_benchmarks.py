@@ -1512,6 +1512,58 @@ def test_committed_h100_files_of_session_bh_give_the_quoted_figures():
     assert rate == {"select": 3.01, "concat alone": 0.87, "moments": 2.17}
 
 
+CPU_BH = ROOT / "benchmarks" / "runs" / "cpu_session_bh"
+
+
+def test_compact_fits_files_of_session_bh_give_the_quoted_figures():
+    """RESULTS.md ("Fits that narrow as the seeds stop", session BH): 8 point-mass seeds on
+    this CPU with and without `compact_fits`, and the estimate for the card's 8-seed epochs."""
+    rows = {}
+    for c in ("false", "true"):
+        (r,) = _rows(CPU_BH / f"pm_s8_compact_{c}.json")
+        assert (r["preset"], r["seeds"]) == ("point_mass", 8)
+        assert r["overrides"] == [
+            "ensemble.patience=2",
+            "ensemble.max_epochs=200",
+            f"compact_fits={c}",
+        ]
+        rows[c] = r
+    plain, compact = rows["false"], rows["true"]
+    # the same fits: every seed's mean epochs and the loops' steps alike
+    assert plain["fit_epochs"] == compact["fit_epochs"]
+    assert plain["fit_steps"] == compact["fit_steps"] == [400.0, 284.0, 218.0]
+    epochs = {c: [round(e, 3) for e in r["epoch_s_all"]] for c, r in rows.items()}
+    assert epochs == {"false": [1.345, 0.911, 0.743], "true": [1.03, 0.477, 0.484]}
+    pairs = zip(plain["epoch_s_all"], compact["epoch_s_all"], strict=True)
+    ratio = [round(b / a, 2) for a, b in pairs]
+    assert ratio == [0.77, 0.52, 0.65]
+    assert [round(r["compile_s"], 1) for r in (plain, compact)] == [18.4, 33.1]
+
+    # the card (an estimate): session BH's 8-seed epochs, each fit taken to last its seeds'
+    # mean epochs, a step at width w costing the fit loop's 0.158 ms (1 seed) to 0.479 ms
+    # (8) linearly; the phases of widths 8, 4, 2, 1 end as the 5th, 3rd, 2nd and 1st longest
+    # seed stops
+    (r8,) = _rows(PROFILES_BH / "e50_barrier_s8.json")
+    (r1,) = _rows(PROFILES_BH / "e50_barrier_s1.json")
+
+    def cost(w):
+        return 0.158 + (0.479 - 0.158) * (w - 1) / 7
+
+    shares = []
+    for per_seed in r8["fit_epochs"]:
+        d = sorted(per_seed, reverse=True)
+        done, phased = 0.0, 0.0
+        for w, after in [(8, 4), (4, 2), (2, 1), (1, 0)]:
+            phased += (d[after] - done) * cost(w)
+            done = d[after]
+        shares.append((phased, d[0] * cost(8)))
+    assert [round(a / b, 2) for a, b in shares] == [0.78, 0.8, 0.74]
+    share = sum(a for a, _ in shares) / sum(b for _, b in shares)
+    # the split of the same files: 13.79 s outside the fits, 7.83 s in them
+    estimate = (13.79 + 7.83 * share) / sum(r1["epoch_s_all"])
+    assert (round(share, 2), round(estimate, 2)) == (0.77, 2.11)
+
+
 def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
     """RESULTS.md (session BB) quotes these result files; recompute its figures from them."""
     assert "H100" in (PROFILES_BB / "gpu.txt").read_text()
@@ -1689,8 +1741,8 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         config, _, seeds, _ = train._resolve_config(train.build_parser().parse_args(args))
         assert config.physics == env["EXPECT_PHYSICS"], command
         configs.append((seeds, config))
-    (bf16_seeds, bf16_125k), (eight_seeds, eight_50k) = configs
-    # step 1: session BH's float32 run of seeds 4-7 to 125k with session BC's bfloat16
+    (eight_seeds, eight_50k), (bf16_seeds, bf16_125k) = configs
+    # step 3: session BH's float32 run of seeds 4-7 to 125k with session BC's bfloat16
     # settings, its per-leaf Adam without the barrier included (the program session BC ran)
     assert bf16_seeds == [4, 5, 6, 7]
     _, bh = _committed_config("hopper_vec50_seeds4to7_125k_h100_session_bh")
@@ -1722,6 +1774,38 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         )
         == bc
     )
+
+
+def test_still_to_run_compact_fits_step_names_a_preset_and_settings_that_resolve():
+    """The list's step 1 (8-seed epochs without and with `compact_fits`) passes
+    `profile_epoch.py` a preset and settings that make valid configs, differing from session
+    BH's `e50_barrier_s8.json` in `compact_fits` alone, and its processes' caps fit a call."""
+    import re
+    import shlex
+
+    from mbpo_jax.config import override, preset
+
+    (span,) = [s for s in _still_to_run_spans() if "gpu_run.sh" in s and "profile_epoch" in s]
+    words = shlex.split(span)
+    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
+    inner = words[3].replace("\\$", "$")  # bash unescapes \$ in double quotes; shlex does not
+    values = re.search(r"^for c in ([a-z ]+); do", inner).group(1).split()
+    assert values == ["false", "true"]
+    (cap,) = [
+        int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/profile_epoch.py", inner)
+    ]
+    assert cap * len(values) <= 570
+    args = shlex.split(inner.split("benchmarks/profile_epoch.py", 1)[1].split(";", 1)[0])
+    assert "--no-split" in args and args[args.index("--out") + 1] == "$RES/e50_compact_$c.json"
+    assert args[args.index("--seeds") + 1] == "8"
+    name = args[args.index("--preset") + 1]
+    sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+    assert sets[-1] == "compact_fits=$c"
+    (bh,) = _rows(PROFILES_BH / "e50_barrier_s8.json")
+    assert bh["overrides"] == sets[:-1] and bh["preset"] == name
+    for c in values:
+        cfg = override(preset(name), [*sets[:-1], f"compact_fits={c}"]).validate()
+        assert cfg.compact_fits == (c == "true") and cfg.ensemble.moments_barrier
 
 
 def _committed_config(name: str) -> tuple[dict, object]:
