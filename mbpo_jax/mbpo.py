@@ -527,6 +527,15 @@ class MBPO:
         def fit_only(s):
             return self._fit(s, s.key)[0]
 
+        def fits(seeds):  # as the epoch fits them (`compact_fits`)
+            if cfg.compact_fits:
+                return seeds.replace(
+                    model=model_fit.fit_seeds(self.model, seeds.model, seeds.env_buffer, seeds.key)[
+                        0
+                    ]
+                )
+            return jax.vmap(fit_only, axis_name=SEED_AXIS)(seeds)
+
         def rollout_only(s, k):
             return self._rollout(s, k, s.key)[0]
 
@@ -541,7 +550,7 @@ class MBPO:
         sac_step = per_step(lambda s: self._sac_phase(s)[0])
         fns = {
             "env": (jax.jit(env_step), ()),
-            "model_fit": (jax.jit(jax.vmap(fit_only, axis_name=SEED_AXIS)), ()),
+            "model_fit": (jax.jit(fits), ()),
             "rollout": (jax.jit(jax.vmap(rollout_only, in_axes=(0, None))), (k,)),
             "sac": (jax.jit(jax.vmap(sac_step)), ()),
         }
