@@ -104,7 +104,8 @@ def combine(paths: list[str]) -> dict:
     Model: epoch_s = fixed[row] + c[fit] * fit_steps, with one fixed part per result row and
     one cost per fit minibatch step for each fit program: rows with the same `XLA_FLAGS`,
     seed count, ensemble configuration and `compact_fits` share it (with `compact_fits` a
-    step is a loop step at whatever width its phase runs, so its cost is an average). Epochs without a fit are left out.
+    step is a loop step at whatever width its phase runs, so its cost is an average). Epochs
+    without a fit are left out.
 
     Returns:
         {"rows": [{"label", "epochs", "fixed_s", "fit"}], "ms_per_fit_step": {fit: ms},
