@@ -408,6 +408,17 @@ def test_fit_seeds_narrowing_as_seeds_stop_fits_each_seed_as_the_seed_vmap_does(
     assert predicates and set(predicates) == {()}
     # one epoch loop a phase (widths 5, 3, 2, 1), each holding the minibatch and holdout loops
     assert len(predicates) == 1 + 4 * 3, predicates
+    # one seed: a single phase, the plain fit's
+    one = functools.partial(jax.tree.map, lambda x: x[:1])
+    got1, m1 = jax.jit(functools.partial(model_fit.fit_seeds, model))(
+        *map(one, (states, bufs)), fit_keys[:1]
+    )
+    ref1, r1 = jax.jit(model.fit)(
+        *(jax.tree.map(lambda x: x[0], t) for t in (states, bufs)), fit_keys[0]
+    )
+    assert int(m1["epochs"][0]) == int(r1["epochs"]) == epochs[0]
+    assert int(m1["loop_steps"][0]) == int(r1["loop_steps"]) == epochs[0] * batches[0]
+    chex.assert_trees_all_close(jax.tree.map(lambda x: x[0], got1), ref1, atol=1e-5)
 
 
 def test_jit_and_non_jit_agree():
