@@ -33,7 +33,10 @@ kernels). Keep DIR out of what a GPU call brings back: a trace runs to megabytes
 --trips says how the vmapped seeds' minibatch loop counts its trips: `batched` (each seed its
 own count, so the loop predicate is batched and XLA selects every loop-carried buffer between
 its old and new value each step) or `shared` (one count over the seed axis, `fit(...,
-axis_name=...)`, as MBPO fits since session X). --holdout-chunk sets
+axis_name=...)`, as MBPO fits since session X) or `compact` (`model_fit.fit_seeds`, as MBPO
+fits with `compact_fits`: the seeds' epochs in phases of narrowing width as they stop; with
+--patience and --data system the seeds stop apart, and `seed_epochs` records where).
+--holdout-chunk sets
 `EnsembleConfig.holdout_chunk` (0: the whole padded holdout in one pass after each epoch).
 """
 
@@ -52,7 +55,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from mbpo_jax import replay
+from mbpo_jax import model_fit, replay
 from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
 from mbpo_jax.logger import write_results
 from mbpo_jax.precision import MATMUL_DTYPES
@@ -65,14 +68,26 @@ from sac_update import innermost_loop_kernels
 OBS, ACT = 11, 3
 
 
-def _buffer(key, rows: int, capacity: int = 0) -> replay.ReplayBuffer:
+def _buffer(key, rows: int, capacity: int = 0, data: str = "random") -> replay.ReplayBuffer:
+    """D_env of `rows` transitions: pure noise ("random"), or ("system") one fixed smooth
+    system, s' = s + 0.1 tanh(s W + a V) plus noise and r = mean(s) plus noise, which a fit
+    learns over tens of epochs, so that early stopping ends the seeds' fits apart."""
     k = jax.random.split(key, 4)
+    obs = jax.random.normal(k[0], (rows, OBS))
+    action = jax.random.uniform(k[1], (rows, ACT), minval=-1, maxval=1)
+    if data == "random":
+        reward = jax.random.normal(k[2], (rows,))
+        next_obs = jax.random.normal(k[3], (rows, OBS))
+    else:
+        w, v = jax.random.split(jax.random.PRNGKey(123))  # the same system for every seed
+        drift = jnp.tanh(
+            obs @ jax.random.normal(w, (OBS, OBS)) + action @ jax.random.normal(v, (ACT, OBS))
+        )
+        noise = 0.01 * jax.random.normal(k[3], (rows, OBS + 1))
+        next_obs = obs + 0.1 * drift + noise[:, :OBS]
+        reward = obs.mean(-1) + noise[:, OBS]
     data = Transition(
-        obs=jax.random.normal(k[0], (rows, OBS)),
-        action=jax.random.uniform(k[1], (rows, ACT), minval=-1, maxval=1),
-        reward=jax.random.normal(k[2], (rows,)),
-        next_obs=jax.random.normal(k[3], (rows, OBS)),
-        terminal=jnp.zeros((rows,)),
+        obs=obs, action=action, reward=reward, next_obs=next_obs, terminal=jnp.zeros((rows,))
     )
     example = jax.tree.map(lambda x: x[0], data)
     return replay.insert(replay.init(example, max(rows, capacity)), data)
@@ -90,12 +105,14 @@ def time_fit(
     trips: str = "batched",
     holdout_chunk: int = EnsembleConfig.holdout_chunk,
     matmul: str = "float32",
+    patience: int = 0,
+    data: str = "random",
 ) -> dict:
-    # patience above the epoch cap: every member trains exactly `epochs` epochs
+    # patience 0: above the epoch cap, so every member trains exactly `epochs` epochs
     cfg = dataclasses.replace(
         EnsembleConfig(),
         max_epochs=epochs,
-        patience=epochs + 1,
+        patience=patience or epochs + 1,
         steps_per_trip=spt,
         flat_adam=adam.startswith("flat"),
         moments_barrier=adam.endswith("_barrier"),
@@ -105,10 +122,13 @@ def time_fit(
     model = DynamicsEnsemble(cfg, OBS, ACT)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     states = jax.jit(jax.vmap(model.init))(keys)
-    bufs = jax.jit(jax.vmap(lambda k: _buffer(k, rows, capacity)))(keys)
+    bufs = jax.jit(jax.vmap(lambda k: _buffer(k, rows, capacity, data)))(keys)
     t0 = time.perf_counter()
-    axis = "seeds" if trips == "shared" else None
-    fit_fn = jax.vmap(functools.partial(model.fit, axis_name=axis), axis_name="seeds")
+    if trips == "compact":  # the seeds' fits narrowing as they stop (MBPOConfig.compact_fits)
+        fit_fn = functools.partial(model_fit.fit_seeds, model)
+    else:
+        axis = "seeds" if trips == "shared" else None
+        fit_fn = jax.vmap(functools.partial(model.fit, axis_name=axis), axis_name="seeds")
     fit = jax.jit(fit_fn).lower(states, bufs, keys).compile()
     _, m = jax.block_until_ready(fit(states, bufs, keys))
     compile_s = time.perf_counter() - t0
@@ -121,6 +141,8 @@ def time_fit(
         times.append(time.perf_counter() - t0)
     n_train = int(m["num_train"][0])
     steps = epochs * -(-n_train // cfg.batch_size)
+    if patience:  # the seeds stop apart: the steps the loops ran (at whatever width)
+        steps = int(m["loop_steps"][0])
     s = statistics.median(times)
     kernels_traced = trace_processes = None
     if trace_dir:
@@ -139,6 +161,9 @@ def time_fit(
         "matmul": matmul,
         "seeds": seeds,
         "epochs": int(m["epochs"][0]),
+        "patience": patience,
+        "data": data,
+        "seed_epochs": [int(e) for e in m["epochs"]],
         "minibatch_steps": steps,
         "fit_s": s,
         "ms_per_step": 1e3 * s / steps,
@@ -176,9 +201,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--trips",
         nargs="+",
-        choices=["batched", "shared"],
+        choices=["batched", "shared", "compact"],
         default=["batched"],
-        help="each vmapped seed its own minibatch-loop trip count, or one shared count",
+        help="each vmapped seed its own minibatch-loop trip count, one shared count, or the "
+        "seeds' fits narrowing as they stop (model_fit.fit_seeds, shared counts per phase)",
+    )
+    p.add_argument(
+        "--patience",
+        type=int,
+        default=0,
+        help="early stopping's patience, --epochs the cap (0: off, every fit runs --epochs)",
+    )
+    p.add_argument(
+        "--data",
+        choices=["random", "system"],
+        default="random",
+        help="noise, or a smooth system the fits learn over tens of epochs (with --patience)",
     )
     p.add_argument(
         "--holdout-chunk",
@@ -239,6 +277,8 @@ def main(argv=None):
                     trips=trips,
                     holdout_chunk=chunk,
                     matmul=matmul,
+                    patience=a.patience,
+                    data=a.data,
                 )
                 rows.append(r)
                 print(

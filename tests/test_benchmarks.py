@@ -367,6 +367,21 @@ def test_update_stats_see_the_fused_passes_extra_flops_in_fewer_kernels():
     assert 0 < fused["kernels"] < grouped["kernels"]
 
 
+def test_fit_loop_with_early_stopping_runs_compact_fits_as_the_shared_ones(tmp_path):
+    """`fit_loop.py --patience P --data system --trips shared compact`: the seeds stop on their
+    own (their epochs recorded), and `model_fit.fit_seeds` fits them as the seed vmap does."""
+    bench = _load("fit_loop")
+    args = ["--rows", "600", "--epochs", "6", "--steps-per-trip", "1", "--repeats", "1"]
+    args += ["--seeds", "2", "--adam", "flat_barrier", "--patience", "1", "--data", "system"]
+    shared, compact = bench.main([*args, "--trips", "shared", "compact"])
+    assert (shared["trips"], compact["trips"]) == ("shared", "compact")
+    assert shared["seed_epochs"] == compact["seed_epochs"]
+    assert all(1 <= e <= 6 for e in shared["seed_epochs"])
+    # the loops' own steps: the slowest seed's epochs at 2 minibatches an epoch
+    assert shared["minibatch_steps"] == compact["minibatch_steps"] == 2 * max(shared["seed_epochs"])
+    assert (shared["patience"], shared["data"]) == (1, "system")
+
+
 def test_fit_loop_times_each_steps_per_trip_and_counts_minibatch_steps(tmp_path):
     bench = _load("fit_loop")
     out = tmp_path / "fit.json"
@@ -1539,6 +1554,18 @@ def test_compact_fits_files_of_session_bh_give_the_quoted_figures():
     assert ratio == [0.77, 0.52, 0.65]
     assert [round(r["compile_s"], 1) for r in (plain, compact)] == [18.4, 33.1]
 
+    # the fit alone (`fit_loop.py --data system --patience 5`), 8 seeds stopping after 89-108
+    # epochs: 0.91x the shared fit's time, where seed-steps (this CPU's cost, linear in the
+    # width) give 0.90x: widths 8, 4, 2, 1 over 93, 4, 9 and 2 epochs against 108 at 8
+    fit = {r["trips"]: r for r in _rows(CPU_BH / "fit_compact.json")}
+    assert fit["shared"]["seed_epochs"] == fit["compact"]["seed_epochs"]
+    d = sorted(fit["shared"]["seed_epochs"], reverse=True)
+    assert d == [108, 106, 97, 94, 93, 93, 89, 89]
+    assert fit["shared"]["minibatch_steps"] == fit["compact"]["minibatch_steps"] == 108 * 7
+    seed_steps = d[4] * 8 + (d[2] - d[4]) * 4 + (d[1] - d[2]) * 2 + (d[0] - d[1])
+    assert round(seed_steps / (d[0] * 8), 2) == 0.9
+    assert round(fit["compact"]["fit_s"] / fit["shared"]["fit_s"], 2) == 0.91
+
     # the card (an estimate): session BH's 8-seed epochs, each fit taken to last its seeds'
     # mean epochs, a step at width w costing the fit loop's 0.158 ms (1 seed) to 0.479 ms
     # (8) linearly; the phases of widths 8, 4, 2, 1 end as the 5th, 3rd, 2nd and 1st longest
@@ -1806,6 +1833,33 @@ def test_still_to_run_compact_fits_step_names_a_preset_and_settings_that_resolve
     for c in values:
         cfg = override(preset(name), [*sets[:-1], f"compact_fits={c}"]).validate()
         assert cfg.compact_fits == (c == "true") and cfg.ensemble.moments_barrier
+
+
+def test_still_to_run_fit_widths_step_names_flags_that_fit_loop_parses():
+    """Step 1's follow-up, the fit step at 2 and 4 seeds, parses as `fit_loop.py` arguments
+    that repeat session BH's traced rows at the widths between them, and its cap fits a call."""
+    import re
+    import shlex
+
+    (span,) = [s for s in _still_to_run_spans() if "gpu_run.sh" in s and "fit_loop.py" in s]
+    words = shlex.split(span)
+    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
+    inner = words[3].replace("\\$", "$")
+    (cap,) = [int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/fit_loop.py", inner)]
+    assert cap <= 150
+    a = (
+        _load("fit_loop")
+        .build_parser()
+        .parse_args(shlex.split(inner.split("benchmarks/fit_loop.py", 1)[1]))
+    )
+    assert a.seeds == [2, 4] and a.adam == ["flat_barrier"] and a.trips == ["shared"]
+    assert a.out == "$RES/fit_widths.json" and not a.patience and a.data == "random"
+    bh = json.loads((PROFILES_BH / "fit_trace_barrier.json").read_text())["meta"]["args"]
+    assert 20_000 in a.rows and (a.capacity, a.steps_per_trip, a.epochs) == (
+        bh["capacity"],
+        bh["steps_per_trip"],
+        bh["epochs"],
+    )
 
 
 def _committed_config(name: str) -> tuple[dict, object]:
