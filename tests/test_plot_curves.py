@@ -153,8 +153,8 @@ def _committed_run(path: str) -> tuple[str, dict]:
         return run, json.load(f)
 
 
-def _card_run_75k(path: str, compiled: float, done: float, peak: float) -> list[dict]:
-    """The records of a committed 75-epoch H100 run of 4 seeds on MuJoCo 4.1.0, after checking
+def _card_run(path: str, compiled: float, done: float, peak: float, epochs: int = 75) -> list[dict]:
+    """The records of a committed H100 run of `epochs` epochs on MuJoCo 4.1.0, after checking
     its log's compile and last line and its peak memory in every record."""
     run, config = _committed_run(path)
     assert (config["run"]["versions"]["mujoco"], config["run"]["versions"]["mujoco-mjx"]) == (
@@ -168,7 +168,7 @@ def _card_run_75k(path: str, compiled: float, done: float, peak: float) -> list[
     assert f"compiled the epoch and the evaluation in {compiled}s" in log
     assert f"done in {done}s" in log
     records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
-    assert [r["epoch"] for r in records] == list(range(1, 76))
+    assert [r["epoch"] for r in records] == list(range(1, epochs + 1))
     assert {round(r["memory/peak_gib"], 2) for r in records} == {peak}
     return records
 
@@ -421,7 +421,7 @@ def test_session_be_bfloat16_seeds_4_to_7_give_the_quoted_figures():
     _assert_ran(config, quoted)
     # D_env has the 125k runs' shape, so the programs are theirs and only the run is shorter
     assert quoted.env_buffer_capacity == 125_000
-    records = _card_run_75k(BF16_SEEDS_4_TO_7_RUN, 112.0, 503.5, 3.04)
+    records = _card_run(BF16_SEEDS_4_TO_7_RUN, 112.0, 503.5, 3.04)
     # against the estimate of step 1 (370.5 s of epochs from session BC's first 75 epochs)
     assert round(_epoch_seconds(BF16_SEEDS_4_TO_7_RUN), 1) == 361.3
     evals = sum(r["time/eval"] for r in records if "eval/return_mean" in r)
@@ -507,7 +507,7 @@ def test_session_bf_75k_runs_give_the_quoted_figures(
     assert config["sac"]["critic_input"] == "shared"  # named, since the field existed
     _assert_ran(config, quoted)
     assert quoted.ensemble.matmul_dtype == "float32" and quoted.ensemble.flat_adam
-    records = _card_run_75k(run, compiled, done, peak)
+    records = _card_run(run, compiled, done, peak)
     assert round(_epoch_seconds(run), 1) == epochs
     assert round(sum(r["time/eval"] for r in records if "eval/return_mean" in r), 1) == evals
     assert [round(x, 1) for x in _returns_at([run], 75_000)] == returns
@@ -593,7 +593,7 @@ def test_session_bg_sac_bfloat16_seeds_4_to_7_give_the_quoted_figures():
     assert config["ensemble"]["moments_barrier"] is False
     _assert_ran(config, quoted, critic_input="broadcast")
     assert quoted.ensemble.matmul_dtype == "float32" and quoted.ensemble.flat_adam
-    records = _card_run_75k(SAC_BF16_SEEDS_4_TO_7_RUN, 116.5, 577.0, 3.2)
+    records = _card_run(SAC_BF16_SEEDS_4_TO_7_RUN, 116.5, 577.0, 3.2)
     assert round(_epoch_seconds(SAC_BF16_SEEDS_4_TO_7_RUN), 1) == 435.7
     assert round(sum(r["time/eval"] for r in records if "eval/return_mean" in r), 1) == 18.7
     # the same seeds' float32 run (session BF, the shared first layer) spent 447.8 s
@@ -646,19 +646,8 @@ def test_session_bh_float32_seeds_4_to_7_to_125k_give_the_quoted_figures(capsys)
     assert config["sac"]["critic_input"] == "broadcast"
     _assert_ran(config, quoted, critic_input="broadcast", moments_barrier=True)
     assert quoted.ensemble.matmul_dtype == "float32" and quoted.ensemble.flat_adam
-    assert (config["run"]["versions"]["mujoco"], config["run"]["versions"]["jaxlib"]) == (
-        "4.1.0",
-        "0.11.2",
-    )
-    with open(os.path.join(run, "gpu.txt")) as f:
-        assert "H100" in f.read()
-    with open(os.path.join(run, "hopper_train.log")) as f:
-        log = f.read()
-    assert "compiled the epoch and the evaluation in 130.5s" in log
-    assert "mbpo-train: done in 1012.2s" in log
-    records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
-    assert [r["epoch"] for r in records] == list(range(1, 126))
-    assert {round(r["memory/peak_gib"], 2) for r in records} == {3.33}
+    assert config["run"]["versions"]["jaxlib"] == "0.11.2"
+    _card_run(FLOAT32_SEEDS_4_TO_7_125K_RUN, 130.5, 1012.2, 3.33, epochs=125)
     args = [run, "--summary", "--evals", "--timing", "--fit-cost", "--labels", "r"]
     assert plot_curves.main(args) == 0
     out = capsys.readouterr().out
