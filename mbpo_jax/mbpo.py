@@ -188,16 +188,14 @@ class MBPO:
         model_states, fit_metrics = model_fit.fit_seeds(
             self.model, seeds.model, seeds.env_buffer, keys[:, 1]
         )
-        fit_metrics = {f"model/{n}": v for n, v in fit_metrics.items()}
-        fit_metrics = jax.vmap(lambda m: {n: _scalar(v) for n, v in m.items()})(fit_metrics)
         seeds = seeds.replace(model=model_states)
         seeds, roll_metrics = jax.vmap(self._rollout, in_axes=(0, None, 0))(seeds, k, keys[:, 2])
+        fit_metrics = jax.vmap(_model_metrics)(fit_metrics)
         return seeds.replace(key=keys[:, 0]), {**fit_metrics, **roll_metrics}
 
     def _fit(self, s: SeedState, key: jax.Array) -> tuple[SeedState, Metrics]:
         model_state, fit_metrics = self.model.fit(s.model, s.env_buffer, key, SEED_AXIS)
-        metrics = {f"model/{n}": _scalar(v) for n, v in _as_dict(fit_metrics).items()}
-        return s.replace(model=model_state), metrics
+        return s.replace(model=model_state), _model_metrics(fit_metrics)
 
     def _rollout(self, s: SeedState, k: jax.Array, key: jax.Array) -> tuple[SeedState, Metrics]:
         model_buffer, roll = branched_rollout(
@@ -528,13 +526,10 @@ class MBPO:
             return self._fit(s, s.key)[0]
 
         def fits(seeds):  # as the epoch fits them (`compact_fits`)
-            if cfg.compact_fits:
-                return seeds.replace(
-                    model=model_fit.fit_seeds(self.model, seeds.model, seeds.env_buffer, seeds.key)[
-                        0
-                    ]
-                )
-            return jax.vmap(fit_only, axis_name=SEED_AXIS)(seeds)
+            if not cfg.compact_fits:
+                return jax.vmap(fit_only, axis_name=SEED_AXIS)(seeds)
+            states, _ = model_fit.fit_seeds(self.model, seeds.model, seeds.env_buffer, seeds.key)
+            return seeds.replace(model=states)
 
         def rollout_only(s, k):
             return self._rollout(s, k, s.key)[0]
@@ -608,6 +603,11 @@ def _as_dict(metrics: Any) -> dict[str, jax.Array]:
     if dataclasses.is_dataclass(metrics):
         return {f.name: getattr(metrics, f.name) for f in dataclasses.fields(metrics)}
     raise TypeError(f"cannot read metrics of type {type(metrics).__name__}")
+
+
+def _model_metrics(fit_metrics: Any) -> Metrics:
+    """One seed's fit metrics as the epoch logs them: "model/NAME", one float each."""
+    return {f"model/{n}": _scalar(v) for n, v in _as_dict(fit_metrics).items()}
 
 
 def _scalar(x: jax.Array) -> jax.Array:
