@@ -1749,6 +1749,22 @@ def _still_to_run_commands() -> list[str]:
     return [s for s in _still_to_run_spans() if "gpu_run.sh train_bg" in s]
 
 
+def _still_to_run_command_line(script: str) -> tuple[str, list[str], list[int]]:
+    """The list's one `SKIP_WHEELS=1 bash benchmarks/gpu_run.sh "..."` step that runs
+    `benchmarks/SCRIPT`: (the command line as bash gets it, the script's arguments up to the
+    first `;`, the `timeout`s it runs under)."""
+    import re
+    import shlex
+
+    (span,) = [s for s in _still_to_run_spans() if "gpu_run.sh" in s and script in s]
+    words = shlex.split(span)
+    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
+    inner = words[3].replace("\\$", "$")  # bash unescapes \$ in double quotes; shlex does not
+    caps = [int(t) for t in re.findall(rf"timeout (\d+) python3 benchmarks/{script}", inner)]
+    args = shlex.split(inner.split(f"benchmarks/{script}", 1)[1].split(";", 1)[0])
+    return inner, args, caps
+
+
 def test_still_to_run_train_commands_resolve_to_valid_configs():
     """Each run the list asks of the card parses as `mbpo-train` arguments into a valid config
     with the physics its guard expects, and follows the run for less than a call's 600 s, so a
@@ -1808,21 +1824,13 @@ def test_still_to_run_compact_fits_step_names_a_preset_and_settings_that_resolve
     `profile_epoch.py` a preset and settings that make valid configs, differing from session
     BH's `e50_barrier_s8.json` in `compact_fits` alone, and its processes' caps fit a call."""
     import re
-    import shlex
 
     from mbpo_jax.config import override, preset
 
-    (span,) = [s for s in _still_to_run_spans() if "gpu_run.sh" in s and "profile_epoch" in s]
-    words = shlex.split(span)
-    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
-    inner = words[3].replace("\\$", "$")  # bash unescapes \$ in double quotes; shlex does not
+    inner, args, (cap,) = _still_to_run_command_line("profile_epoch.py")
     values = re.search(r"^for c in ([a-z ]+); do", inner).group(1).split()
     assert values == ["false", "true"]
-    (cap,) = [
-        int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/profile_epoch.py", inner)
-    ]
     assert cap * len(values) <= 570
-    args = shlex.split(inner.split("benchmarks/profile_epoch.py", 1)[1].split(";", 1)[0])
     assert "--no-split" in args and args[args.index("--out") + 1] == "$RES/e50_compact_$c.json"
     assert args[args.index("--seeds") + 1] == "8"
     name = args[args.index("--preset") + 1]
@@ -1838,20 +1846,9 @@ def test_still_to_run_compact_fits_step_names_a_preset_and_settings_that_resolve
 def test_still_to_run_fit_widths_step_names_flags_that_fit_loop_parses():
     """Step 1's follow-up, the fit step at 2 and 4 seeds, parses as `fit_loop.py` arguments
     that repeat session BH's traced rows at the widths between them, and its cap fits a call."""
-    import re
-    import shlex
-
-    (span,) = [s for s in _still_to_run_spans() if "gpu_run.sh" in s and "fit_loop.py" in s]
-    words = shlex.split(span)
-    assert words[:3] == ["SKIP_WHEELS=1", "bash", "benchmarks/gpu_run.sh"], span
-    inner = words[3].replace("\\$", "$")
-    (cap,) = [int(t) for t in re.findall(r"timeout (\d+) python3 benchmarks/fit_loop.py", inner)]
+    _, args, (cap,) = _still_to_run_command_line("fit_loop.py")
     assert cap <= 150
-    a = (
-        _load("fit_loop")
-        .build_parser()
-        .parse_args(shlex.split(inner.split("benchmarks/fit_loop.py", 1)[1]))
-    )
+    a = _load("fit_loop").build_parser().parse_args(args)
     assert a.seeds == [2, 4] and a.adam == ["flat_barrier"] and a.trips == ["shared"]
     assert a.out == "$RES/fit_widths.json" and not a.patience and a.data == "random"
     bh = json.loads((PROFILES_BH / "fit_trace_barrier.json").read_text())["meta"]["args"]

@@ -153,6 +153,13 @@ def _committed_run(path: str) -> tuple[str, dict]:
         return run, json.load(f)
 
 
+def _tables(run: str, capsys) -> str:
+    """What `plot_curves RUN --summary --evals --timing --fit-cost --labels r` prints."""
+    args = [run, "--summary", "--evals", "--timing", "--fit-cost", "--labels", "r"]
+    assert plot_curves.main(args) == 0
+    return capsys.readouterr().out
+
+
 def _card_run(path: str, compiled: float, done: float, peak: float, epochs: int = 75) -> list[dict]:
     """The records of a committed H100 run of `epochs` epochs on MuJoCo 4.1.0, after checking
     its log's compile and last line and its peak memory in every record."""
@@ -218,9 +225,7 @@ def test_committed_4_seed_50_env_proof_run_gives_the_quoted_figures(capsys):
     assert [round(float(x), 1) for x in evals[125_000]] == [3472.3, 3545.2, 3218.4, 3282.0]
     assert records[-1]["eval/length_mean"] == [1000.0, 1000.0, 1000.0, 933.0]
     assert {round(r["memory/peak_gib"], 2) for r in records} == {3.33}
-    args = [run, "--summary", "--evals", "--timing", "--fit-cost", "--labels", "r"]
-    assert plot_curves.main(args) == 0
-    out = capsys.readouterr().out
+    out = _tables(run, capsys)
     for row in [
         "| r | 25000 | 253.2, 328.5, 303.3, 163.2 | 262.0 +- 63.2 |",
         "| r | 50000 | 1876.9, 2245.2, 997.2, 1391.8 | 1627.8 +- 473.4 |",
@@ -296,9 +301,7 @@ def test_committed_multi_seed_runs_of_session_bc_give_the_quoted_figures(path, c
     records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
     assert [r["epoch"] for r in records] == list(range(1, quoted.total_steps // 1000 + 1))
     assert {round(r["memory/peak_gib"], 2) for r in records} == {peak}
-    args = [run, "--summary", "--evals", "--timing", "--fit-cost", "--labels", "r"]
-    assert plot_curves.main(args) == 0
-    out = capsys.readouterr().out
+    out = _tables(run, capsys)
     assert all(row in out for row in rows)
 
 
@@ -648,9 +651,7 @@ def test_session_bh_float32_seeds_4_to_7_to_125k_give_the_quoted_figures(capsys)
     assert quoted.ensemble.matmul_dtype == "float32" and quoted.ensemble.flat_adam
     assert config["run"]["versions"]["jaxlib"] == "0.11.2"
     _card_run(FLOAT32_SEEDS_4_TO_7_125K_RUN, 130.5, 1012.2, 3.33, epochs=125)
-    args = [run, "--summary", "--evals", "--timing", "--fit-cost", "--labels", "r"]
-    assert plot_curves.main(args) == 0
-    out = capsys.readouterr().out
+    out = _tables(run, capsys)
     for row in [
         "| r | 75000 | 3261.9, 1832.7, 3257.5, 2366.3 | 2679.6 +- 610.0 | 1000, 555, 1000, 731 |",
         "| r | 100000 | 3304.9, 3285.3, 3228.8, 1851.0 | 2917.5 +- 616.4 | 1000, 1000, 1000, 532 |",
