@@ -263,6 +263,8 @@ def _prepare(
 def _hold_mse(
     model: DynamicsEnsemble, d: _FitData, params: Params, axis_name: str | None
 ) -> jax.Array:
+    """float32 [M] holdout MSE of `params` (`holdout_mse`). `d.xh` holds whole chunks, so the
+    smaller of `holdout_chunk` and its rows is the chunk `_prepare` padded to."""
     chunk = min(model.config.holdout_chunk, d.xh.shape[0])
     return holdout_mse(model, params, d.xh, d.yh, d.hold_count, chunk, axis_name)
 
