@@ -34,8 +34,9 @@ kernels). Keep DIR out of what a GPU call brings back: a trace runs to megabytes
 own count, so the loop predicate is batched and XLA selects every loop-carried buffer between
 its old and new value each step) or `shared` (one count over the seed axis, `fit(...,
 axis_name=...)`, as MBPO fits since session X) or `compact` (`model_fit.fit_seeds`, as MBPO
-fits with `compact_fits`: the seeds' epochs in phases of narrowing width as they stop; with
---patience and --data system the seeds stop apart, and `seed_epochs` records where).
+fits with `compact_fits`: the seeds' epochs in phases of narrowing width as they stop, the
+widths halving) or `compact_every` (a phase for each seed that stops, `compact_widths="every"`);
+with --patience and --data system the seeds stop apart, and `seed_epochs` records where).
 --holdout-chunk sets
 `EnsembleConfig.holdout_chunk` (0: the whole padded holdout in one pass after each epoch).
 """
@@ -124,8 +125,9 @@ def time_fit(
     states = jax.jit(jax.vmap(model.init))(keys)
     bufs = jax.jit(jax.vmap(lambda k: _buffer(k, rows, capacity, data)))(keys)
     t0 = time.perf_counter()
-    if trips == "compact":  # the seeds' fits narrowing as they stop (MBPOConfig.compact_fits)
-        fit_fn = functools.partial(model_fit.fit_seeds, model)
+    if trips.startswith("compact"):  # the seeds' fits narrowing as they stop (compact_fits)
+        schedule = "every" if trips == "compact_every" else "halving"
+        fit_fn = functools.partial(model_fit.fit_seeds, model, schedule=schedule)
     else:
         axis = "seeds" if trips == "shared" else None
         fit_fn = jax.vmap(functools.partial(model.fit, axis_name=axis), axis_name="seeds")
@@ -201,10 +203,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--trips",
         nargs="+",
-        choices=["batched", "shared", "compact"],
+        choices=["batched", "shared", "compact", "compact_every"],
         default=["batched"],
         help="each vmapped seed its own minibatch-loop trip count, one shared count, or the "
-        "seeds' fits narrowing as they stop (model_fit.fit_seeds, shared counts per phase)",
+        "seeds' fits narrowing as they stop (model_fit.fit_seeds, shared counts per phase; "
+        "widths halving, or one phase for each seed that stops)",
     )
     p.add_argument(
         "--patience",

@@ -103,9 +103,10 @@ def combine(paths: list[str]) -> dict:
 
     Model: epoch_s = fixed[row] + c[fit] * fit_steps, with one fixed part per result row and
     one cost per fit minibatch step for each fit program: rows with the same `XLA_FLAGS`,
-    seed count, ensemble configuration and `compact_fits` share it (with `compact_fits` a
-    step is a loop step at whatever width its phase runs, so its cost is an average). Epochs
-    without a fit are left out.
+    seed count, ensemble configuration, `compact_fits` and `compact_widths` share it (with
+    `compact_fits` a step is a loop step at whatever width its phase runs, so its cost is an
+    average). A row without a recorded `compact_fits` ran before it was the default, so
+    without it unless its overrides say otherwise. Epochs without a fit are left out.
 
     Returns:
         {"rows": [{"label", "epochs", "fixed_s", "fit"}], "ms_per_fit_step": {fit: ms},
@@ -128,12 +129,19 @@ def combine(paths: list[str]) -> dict:
             raise ValueError(f"{path}: no profile_epoch result rows")
         meta = results["meta"]
         for row in rows:
-            cfg = override(preset(meta["args"]["preset"]), row["overrides"])
+            base = preset(meta["args"]["preset"])
+            if "compact_fits" not in row:  # written before compact fits were the default
+                base = dataclasses.replace(base, compact_fits=False)
+            cfg = override(base, row["overrides"])
             labels.append(f"{path}: S={row['seeds']} {' '.join(row['overrides'])}".strip())
-            ens = [o for o in row["overrides"] if o.startswith(("ensemble.", "compact_fits"))]
+            ens = [o for o in row["overrides"] if o.startswith("ensemble.")]
+            if cfg.compact_fits:  # named whether set or a default, as the program differs
+                ens.append("compact_fits=true")
+                if cfg.compact_widths != "halving":
+                    ens.append(f"compact_widths={cfg.compact_widths}")
             fit = f"XLA_FLAGS='{meta.get('xla_flags', '')}' S={row['seeds']} {' '.join(ens)}"
-            # the ensemble config and `compact_fits` decide the program; the name only labels it
-            row_fit.append((fit.strip(), repr(cfg.ensemble), cfg.compact_fits))
+            # the ensemble config and the seeds' fits decide the program; the name labels it
+            row_fit.append((fit.strip(), repr(cfg.ensemble)))
             for t, steps in zip(row["epoch_s_all"], _row_fit_steps(cfg, row), strict=True):
                 if steps is not None:
                     design.append((len(labels) - 1, steps))
@@ -289,6 +297,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
             "fit_epochs": fit_epochs,
             "num_train": num_train,
             "fit_steps": steps,
+            # how the seeds' fits ran, recorded since the default became compact (session BI)
+            "compact_fits": cfg.compact_fits,
+            "compact_widths": cfg.compact_widths,
             "split_s": split,
             "floor_s": floor_epoch,
             "peak_gib": peak_memory_gib(),

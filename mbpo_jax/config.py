@@ -12,6 +12,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from mbpo_jax import model_fit
 from mbpo_jax.dynamics import EnsembleConfig
 from mbpo_jax.sac import SACConfig
 
@@ -47,8 +48,12 @@ class MBPOConfig:
             elite; "stratified" costs 1/B of the network passes and activation memory.
         compact_fits: with several seeds, each model fit narrows its seed vmap as the seeds'
             fits stop (`model_fit.fit_seeds`: widths S, S/2, ..., 1), so the slowest seed's
-            last epochs do not cost every seed's; the same results, more to compile. Off
-            until the card has timed it.
+            last epochs do not cost every seed's; the same results, more to compile. On by
+            default since the card timed it (8 seeds' fit steps 0.69x as costly on an H100,
+            benchmarks/RESULTS.md, session BI); one seed's fit is one phase of width 1.
+        compact_widths: the widths of those phases, "halving" (S, ceil(S/2), ..., 1, the
+            one the card timed) or "every" (S, S-1, ..., 1: a phase for each seed that stops,
+            S programs to compile; `model_fit.phase_widths`).
     Numbers:
         real_ratio: share of each SAC batch drawn from D_env (the rest from D_model).
         rollout_schedule: (start epoch, end epoch, min k, max k), truncated linear in the epoch.
@@ -73,7 +78,8 @@ class MBPOConfig:
     eval_every: int = 1
     physics: str = "faithful"
     rollout_elites: str = "stratified"
-    compact_fits: bool = False
+    compact_fits: bool = True
+    compact_widths: str = "halving"
     real_ratio: float = 0.05
     rollout_schedule: tuple[int, int, int, int] = (20, 150, 1, 15)
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
@@ -124,6 +130,11 @@ class MBPOConfig:
             envs.solver_caps(self.physics)
         except ValueError as e:
             raise ValueError(f"physics: {e}") from None
+        if self.compact_widths not in model_fit.PHASE_WIDTHS:
+            raise ValueError(
+                f"compact_widths: must be one of {list(model_fit.PHASE_WIDTHS)}, got "
+                f"{self.compact_widths!r}"
+            )
         if self.rollout_elites not in ROLLOUT_ELITES:
             raise ValueError(
                 f"rollout_elites: must be one of {sorted(ROLLOUT_ELITES)}, got "
@@ -197,6 +208,11 @@ class MBPOConfig:
             # nor did it write the moments behind a barrier (the default since 2026-12-22):
             # the same values up to rounding, but a rerun should compile the step it ran
             ensemble.setdefault("moments_barrier", False)
+        if "ensemble" in d:
+            # a saved run without the key fitted its seeds under a plain vmap (the only way
+            # until 2026-12-22): the same results up to rounding, but a rerun should compile
+            # the fits it ran
+            d.setdefault("compact_fits", False)
         d["ensemble"] = _build(EnsembleConfig, ensemble)
         sac = dict(d.get("sac", {}))
         if "sac" in d:

@@ -186,7 +186,7 @@ class MBPO:
             return jax.vmap(self._model_phase, in_axes=(0, None), axis_name=SEED_AXIS)(seeds, k)
         keys = jax.vmap(lambda key: jax.random.split(key, 3))(seeds.key)
         model_states, fit_metrics = model_fit.fit_seeds(
-            self.model, seeds.model, seeds.env_buffer, keys[:, 1]
+            self.model, seeds.model, seeds.env_buffer, keys[:, 1], self.config.compact_widths
         )
         seeds = seeds.replace(model=model_states)
         seeds, roll_metrics = jax.vmap(self._rollout, in_axes=(0, None, 0))(seeds, k, keys[:, 2])
@@ -528,7 +528,9 @@ class MBPO:
         def fits(seeds):  # as the epoch fits them (`compact_fits`)
             if not cfg.compact_fits:
                 return jax.vmap(fit_only, axis_name=SEED_AXIS)(seeds)
-            states, _ = model_fit.fit_seeds(self.model, seeds.model, seeds.env_buffer, seeds.key)
+            states, _ = model_fit.fit_seeds(
+                self.model, seeds.model, seeds.env_buffer, seeds.key, cfg.compact_widths
+            )
             return seeds.replace(model=states)
 
         def rollout_only(s, k):

@@ -451,29 +451,52 @@ def _put(tree: Any, order: jax.Array | None, width: int, sub: Any) -> Any:
     return jax.tree.map(lambda a, b: a.at[order[:width]].set(b), tree, sub)
 
 
+PHASE_WIDTHS = ("halving", "every")
+
+
+def phase_widths(num_seeds: int, schedule: str = "halving") -> list[int]:
+    """The widths of `fit_seeds`' phases, widest first.
+
+    "halving": S, ceil(S / 2), ..., 1 (log2 S + 1 programs); "every": S, S - 1, ..., 1, a
+    phase for each seed that stops, so no stopped seed is carried past the next one's stop,
+    at S programs to compile.
+    """
+    if schedule not in PHASE_WIDTHS:
+        raise ValueError(f"phase widths: must be one of {PHASE_WIDTHS}, got {schedule!r}")
+    if schedule == "every":
+        return list(range(num_seeds, 0, -1))
+    widths = [num_seeds]
+    while widths[-1] > 1:
+        widths.append((widths[-1] + 1) // 2)
+    return widths
+
+
 def fit_seeds(
     model: DynamicsEnsemble,
     states: EnsembleState,
     buffers: ReplayBuffer,
     keys: PRNGKey,
+    schedule: str = "halving",
 ) -> tuple[EnsembleState, dict[str, jax.Array]]:
     """`fit` for S seeds at once (leading axis S on every argument), narrowing as they stop.
 
     Under a plain seed vmap every seed's fit runs until the slowest seed's has stopped, each
     epoch at the cost of all S seeds (on an H100 the vmapped fits of 8 seeds ran 2.26x the
     steps of one seed's, benchmarks/RESULTS.md, session BH). Here the epochs run in phases of
-    widths S, ceil(S / 2), ..., 1: each phase vmaps the epoch over that many seeds, the ones
-    still training gathered first, until no more than the next width still train; then their
-    carries go back and the next, narrower phase takes over. A seed that has stopped is left
-    as it is. Every seed takes the epochs it takes alone, so the results are those of
-    `jax.vmap(fit, axis_name=...)` up to the rounding of batched products of other widths;
-    the phases' loops add programs to compile (one per width).
+    narrowing width (`phase_widths`: S, ceil(S / 2), ..., 1 by default): each phase vmaps the
+    epoch over that many seeds, the ones still training gathered first, until no more than
+    the next width still train; then their carries go back and the next, narrower phase takes
+    over. A seed that has stopped is left as it is. Every seed takes the epochs it takes
+    alone, so the results are those of `jax.vmap(fit, axis_name=...)` up to the rounding of
+    batched products of other widths; the phases' loops add programs to compile (one per
+    width).
 
     Args:
         model: the DynamicsEnsemble.
         states: EnsembleState stacked over [S].
         buffers: ReplayBuffer stacked over [S] (one capacity).
         keys: [S] PRNG keys.
+        schedule: the phases' widths, "halving" or "every" (`phase_widths`).
 
     Returns:
         (new states, metrics) stacked over [S], as `fit` returns them; `loop_steps` is the
@@ -484,9 +507,7 @@ def fit_seeds(
     vmap_seeds = functools.partial(jax.vmap, axis_name=axis)
     d, carry = vmap_seeds(lambda s, b, k: _prepare(model, s, b, k, axis))(states, buffers, keys)
     num_seeds = keys.shape[0]
-    widths = [num_seeds]
-    while widths[-1] > 1:
-        widths.append((widths[-1] + 1) // 2)
+    widths = phase_widths(num_seeds, schedule)
     epoch_fn = vmap_seeds(lambda dd, cc: _epoch(model, dd, cc, axis))
     steps = jnp.int32(0)
     for width, after in zip(widths, [*widths[1:], 0], strict=True):

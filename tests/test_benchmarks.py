@@ -250,6 +250,37 @@ def test_profile_epoch_combine_recovers_fixed_parts_and_a_shared_step_cost(tmp_p
     assert "broken.json: not valid JSON" in capsys.readouterr().err
 
 
+def test_profile_epoch_combine_keys_the_fits_by_how_the_seeds_fits_ran(tmp_path):
+    """Rows written before `compact_fits` was the default (no recorded field) ran the plain
+    seed vmap: they share a step cost with a row that set `compact_fits=false`, while rows
+    that recorded compact fits, halving or one phase for every stop, get costs of their own."""
+    bench = _load("profile_epoch")
+    steps = [400.0, 3000.0, 1500.0]
+    rows = [  # (overrides, recorded fields, fixed s, ms a step)
+        ([], {}, 3.0, 0.5),  # session BH's files: the plain vmap, no field
+        (["compact_fits=false"], {}, 2.0, 0.5),  # session BI's step 1
+        ([], {"compact_fits": True, "compact_widths": "halving"}, 1.0, 0.3),
+        (["compact_widths=every"], {"compact_fits": True, "compact_widths": "every"}, 1.5, 0.2),
+    ]
+    paths = []
+    for i, (overrides, recorded, fixed, ms) in enumerate(rows):
+        row = {"seeds": 2, "overrides": overrides, "fit_steps": steps, **recorded}
+        row["epoch_s_all"] = [fixed + ms * 1e-3 * n for n in steps]
+        path = tmp_path / f"r{i}.json"
+        path.write_text(json.dumps({"meta": {"args": {"preset": "point_mass"}}, "rows": [row]}))
+        paths.append(str(path))
+    split = bench.combine(paths)
+    assert [r["fixed_s"] for r in split["rows"]] == pytest.approx([3.0, 2.0, 1.0, 1.5])
+    # the first two rows are one program, named as such whatever their overrides say
+    assert split["ms_per_fit_step"] == {
+        "XLA_FLAGS='' S=2": pytest.approx(0.5),
+        "XLA_FLAGS='' S=2 compact_fits=true": pytest.approx(0.3),
+        "XLA_FLAGS='' S=2 compact_fits=true compact_widths=every": pytest.approx(0.2),
+    }
+    assert split["rows"][0]["fit"] == split["rows"][1]["fit"] == "XLA_FLAGS='' S=2"
+    assert split["mean_abs_residual_s"] < 1e-9
+
+
 def test_kernel_count_counts_launches_not_fused_or_control_ops():
     import jax
     import jax.numpy as jnp
@@ -367,18 +398,31 @@ def test_update_stats_see_the_fused_passes_extra_flops_in_fewer_kernels():
     assert 0 < fused["kernels"] < grouped["kernels"]
 
 
-def test_fit_loop_with_early_stopping_runs_compact_fits_as_the_shared_ones(tmp_path):
-    """`fit_loop.py --patience P --data system --trips shared compact`: the seeds stop on their
-    own (their epochs recorded), and `model_fit.fit_seeds` fits them as the seed vmap does."""
+def test_fit_loop_with_early_stopping_runs_compact_fits_as_the_shared_ones(tmp_path, monkeypatch):
+    """`fit_loop.py --patience P --data system --trips shared compact compact_every`: the seeds
+    stop on their own (their epochs recorded), and `model_fit.fit_seeds` fits them as the seed
+    vmap does, in the phases each names."""
+    from mbpo_jax import model_fit
+
     bench = _load("fit_loop")
+    schedules = []
+    real = model_fit.fit_seeds
+
+    def recording(*args, schedule="halving"):
+        schedules.append(schedule)
+        return real(*args, schedule=schedule)
+
+    monkeypatch.setattr(model_fit, "fit_seeds", recording)
     args = ["--rows", "600", "--epochs", "6", "--steps-per-trip", "1", "--repeats", "1"]
     args += ["--seeds", "2", "--adam", "flat_barrier", "--patience", "1", "--data", "system"]
-    shared, compact = bench.main([*args, "--trips", "shared", "compact"])
-    assert (shared["trips"], compact["trips"]) == ("shared", "compact")
-    assert shared["seed_epochs"] == compact["seed_epochs"]
+    rows = bench.main([*args, "--trips", "shared", "compact", "compact_every"])
+    assert [r["trips"] for r in rows] == ["shared", "compact", "compact_every"]
+    assert set(schedules) == {"halving", "every"} and schedules[-1] == "every"
+    shared = rows[0]
+    assert all(r["seed_epochs"] == shared["seed_epochs"] for r in rows)
     assert all(1 <= e <= 6 for e in shared["seed_epochs"])
     # the loops' own steps: the slowest seed's epochs at 2 minibatches an epoch
-    assert shared["minibatch_steps"] == compact["minibatch_steps"] == 2 * max(shared["seed_epochs"])
+    assert {r["minibatch_steps"] for r in rows} == {2 * max(shared["seed_epochs"])}
     assert (shared["patience"], shared["data"]) == (1, "system")
 
 
@@ -1591,6 +1635,98 @@ def test_compact_fits_files_of_session_bh_give_the_quoted_figures():
     assert (round(share, 2), round(estimate, 2)) == (0.77, 2.11)
 
 
+PROFILES_BI = ROOT / "benchmarks" / "runs" / "h100_profiles_session_bi"
+
+
+def test_committed_h100_files_of_session_bi_give_the_quoted_figures():
+    """RESULTS.md (session BI): step 1 of "Still to run", whole 50-env epochs at 8 seeds without
+    and with `compact_fits`, split against session BH's and session BI's one seed, the fit
+    step at 2 and 4 seeds, and the rule that made `compact_fits` the default."""
+    assert "H100" in (PROFILES_BI / "gpu.txt").read_text()
+    rows = {}
+    for name in ("false", "true", "s1"):
+        (r,) = _rows(PROFILES_BI / f"e50_compact_{name}.json")
+        c = "true" if name == "s1" else name
+        assert (r["preset"], r["seeds"]) == ("hopper-vec50", 1 if name == "s1" else 8)
+        assert r["overrides"] == ["init_exploration_steps=1000", f"compact_fits={c}"]
+        rows[name] = r
+    epochs = {n: [round(e, 2) for e in r["epoch_s_all"]] for n, r in rows.items()}
+    assert epochs == {
+        "false": [5.55, 7.06, 8.29],
+        "true": [5.1, 6.62, 7.31],
+        "s1": [2.87, 3.24, 3.15],
+    }
+    steps = {n: r["fit_steps"] for n, r in rows.items()}
+    assert steps == {
+        "false": [2037.0, 5025.0, 7685.0],
+        "true": [1623.0, 5355.0, 8296.0],
+        "s1": [694.0, 2808.0, 2472.0],
+    }
+    assert [round(rows[n]["compile_s"], 1) for n in rows] == [166.3, 191.9, 149.4]
+    # this machine compiled the plain 8-seed process 1.4x slower than session BH's did
+    (bh8,) = _rows(PROFILES_BH / "e50_barrier_s8.json")
+    assert round(rows["false"]["compile_s"] / bh8["compile_s"], 2) == 1.4
+    assert [round(rows[n]["peak_gib"], 2) for n in rows] == [7.43, 7.43, 1.03]
+    sums = {n: sum(r["epoch_s_all"]) for n, r in rows.items()}
+    # over the sums, against this session's one seed and session BH's (9.41 s)
+    (bh1,) = _rows(PROFILES_BH / "e50_barrier_s1.json")
+    assert [round(sums[n] / sums["s1"], 2) for n in ("false", "true")] == [2.26, 2.06]
+    assert [round(sums[n] / sum(bh1["epoch_s_all"]), 2) for n in ("false", "true")] == [2.22, 2.02]
+    split = {}
+    for base in ("e50_barrier_s1.json", "e50_compact_s1.json"):
+        folder = PROFILES_BH if base.startswith("e50_barrier") else PROFILES_BI
+        for c in ("false", "true"):
+            got = _load("profile_epoch").combine(
+                [str(folder / base), str(PROFILES_BI / f"e50_compact_{c}.json")]
+            )
+            costs = list(got["ms_per_fit_step"].values())
+            split[base[:11], c] = (
+                [round(r["fixed_s"], 2) for r in got["rows"]],
+                [round(x, 3) for x in costs],
+                round(got["mean_abs_residual_s"], 3),
+            )
+    assert split == {
+        ("e50_barrier", "false"): ([2.73, 4.58], [0.167, 0.486], 0.026),
+        ("e50_barrier", "true"): ([2.73, 4.64], [0.167, 0.335], 0.074),
+        ("e50_compact", "false"): ([2.75, 4.58], [0.168, 0.486], 0.021),
+        ("e50_compact", "true"): ([2.75, 4.64], [0.168, 0.335], 0.069),
+    }
+    # the rule of step 1: the fits 0.9x as costly or less for the same steps -> the default
+    assert round(0.335 / 0.486, 2) == 0.69
+    assert (
+        preset("hopper-vec50").compact_fits and preset("hopper-vec50").compact_widths == "halving"
+    )
+
+    data = json.loads((PROFILES_BI / "fit_widths.json").read_text())
+    assert data["meta"]["args"]["capacity"] == 125_000 and data["meta"]["device"].endswith("HBM3")
+    widths = {
+        (r["rows"], r["seeds"]): (round(r["ms_per_step"], 3), r["trip_kernels"])
+        for r in data["rows"]
+    }
+    assert widths == {
+        (2000, 2): (0.271, 43),
+        (2000, 4): (0.402, 43),
+        (20000, 2): (0.216, 43),
+        (20000, 4): (0.326, 43),
+    }
+    assert all(r["trip_kernels_by_op"].get("copy", 0) == 0 for r in data["rows"])
+    # against the line through session BH's 0.158 (1 seed) and 0.479 ms (8) at 20,000 rows
+    line = {w: 0.158 + (0.479 - 0.158) * (w - 1) / 7 for w in (2, 4)}
+    assert [round(widths[20000, w][0] / line[w], 2) for w in (2, 4)] == [1.06, 1.1]
+    # session BH's estimate redone with the measured widths, on this session's compact
+    # epochs: each fit taken to last its seeds' mean epochs, the phases 0.78x the plain
+    # vmap's (measured by the split: 0.69x; a fit's seeds spread wider than their means)
+    cost = dict(zip((1, 2, 4, 8), (0.158, 0.216, 0.326, 0.479), strict=True))
+    phased = plain = 0.0
+    for per_seed in rows["true"]["fit_epochs"]:
+        d, done = sorted(per_seed, reverse=True), 0.0
+        for w, after in [(8, 4), (4, 2), (2, 1), (1, 0)]:
+            phased += (d[after] - done) * cost[w]
+            done = d[after]
+        plain += d[0] * cost[8]
+    assert round(phased / plain, 2) == 0.78
+
+
 def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
     """RESULTS.md (session BB) quotes these result files; recompute its figures from them."""
     assert "H100" in (PROFILES_BB / "gpu.txt").read_text()
@@ -1784,9 +1920,16 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         config, _, seeds, _ = train._resolve_config(train.build_parser().parse_args(args))
         assert config.physics == env["EXPECT_PHYSICS"], command
         configs.append((seeds, config))
-    (eight_seeds, eight_50k), (bf16_seeds, bf16_125k) = configs
+    (eight_seeds, eight_125k), (bf16_seeds, bf16_125k) = configs
+    # step 1: session BI's 8-seed run to 50k (seeds 0-7, today's defaults) at full length
+    assert eight_seeds == list(range(8)) and eight_125k.total_steps == 125_000
+    raw, bi = _committed_config("hopper_vec50_8seeds_50k_compact_h100_session_bi")
+    assert raw["run"]["seeds"] == eight_seeds and raw["compact_fits"] is True
+    assert dataclasses.replace(eight_125k, total_steps=50_000) == bi
+    assert eight_125k.compact_fits and eight_125k.ensemble.moments_barrier
     # step 3: session BH's float32 run of seeds 4-7 to 125k with session BC's bfloat16
-    # settings, its per-leaf Adam without the barrier included (the program session BC ran)
+    # settings, its per-leaf Adam without the barrier or the compact fits included (the
+    # program session BC ran)
     assert bf16_seeds == [4, 5, 6, 7]
     _, bh = _committed_config("hopper_vec50_seeds4to7_125k_h100_session_bh")
     assert (
@@ -1801,62 +1944,52 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
     )
     assert bf16_125k.sac.matmul_dtype == bf16_125k.ensemble.matmul_dtype == "bfloat16"
     assert not (bf16_125k.ensemble.flat_adam or bf16_125k.ensemble.moments_barrier)
-    raw, _ = _committed_config("hopper_vec50_4seeds_bf16_125k_h100_session_bc")
+    raw, bc = _committed_config("hopper_vec50_4seeds_bf16_125k_h100_session_bc")
     assert raw["ensemble"]["flat_adam"] is False and "moments_barrier" not in raw["ensemble"]
-    # step 2: session BC's 8-seed run to 50k (seeds 0-7) under today's defaults, which differ
-    # from the config it ran only in the broadcast first layer and the moments' barrier
-    assert eight_seeds == list(range(8)) and eight_50k.total_steps == 50_000
-    raw, bc = _committed_config("hopper_vec50_8seeds_50k_h100_session_bc")
-    assert raw["run"]["seeds"] == eight_seeds and "moments_barrier" not in raw["ensemble"]
-    assert (eight_50k.sac.critic_input, eight_50k.ensemble.moments_barrier) == ("broadcast", True)
-    assert (
-        dataclasses.replace(
-            eight_50k,
-            sac=dataclasses.replace(eight_50k.sac, critic_input="shared"),
-            ensemble=dataclasses.replace(eight_50k.ensemble, moments_barrier=False),
-        )
-        == bc
-    )
+    assert not (bf16_125k.compact_fits or bc.compact_fits)
 
 
-def test_still_to_run_compact_fits_step_names_a_preset_and_settings_that_resolve():
-    """The list's step 1 (8-seed epochs without and with `compact_fits`) passes
-    `profile_epoch.py` a preset and settings that make valid configs, differing from session
-    BH's `e50_barrier_s8.json` in `compact_fits` alone, and its processes' caps fit a call."""
-    import re
-
+def test_still_to_run_every_widths_step_names_a_preset_and_settings_that_resolve():
+    """The list's step 2 (8-seed epochs with a phase for every stop) passes `profile_epoch.py`
+    a preset and settings that make a valid config, differing from session BI's
+    `e50_compact_true.json` in the phases' widths alone, and its process's cap fits a call;
+    its estimate comes from that file's epochs and the card's step costs by width."""
     from mbpo_jax.config import override, preset
 
-    inner, args, (cap,) = _still_to_run_command_line("profile_epoch.py")
-    values = re.search(r"^for c in ([a-z ]+); do", inner).group(1).split()
-    assert values == ["false", "true"]
-    assert cap * len(values) <= 570
-    assert "--no-split" in args and args[args.index("--out") + 1] == "$RES/e50_compact_$c.json"
+    _, args, (cap,) = _still_to_run_command_line("profile_epoch.py")
+    assert cap <= 340
+    assert "--no-split" in args and args[args.index("--out") + 1] == "$RES/e50_every.json"
     assert args[args.index("--seeds") + 1] == "8"
     name = args[args.index("--preset") + 1]
     sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
-    assert sets[-1] == "compact_fits=$c"
-    (bh,) = _rows(PROFILES_BH / "e50_barrier_s8.json")
-    assert bh["overrides"] == sets[:-1] and bh["preset"] == name
-    for c in values:
-        cfg = override(preset(name), [*sets[:-1], f"compact_fits={c}"]).validate()
-        assert cfg.compact_fits == (c == "true") and cfg.ensemble.moments_barrier
-
-
-def test_still_to_run_fit_widths_step_names_flags_that_fit_loop_parses():
-    """Step 1's follow-up, the fit step at 2 and 4 seeds, parses as `fit_loop.py` arguments
-    that repeat session BH's traced rows at the widths between them, and its cap fits a call."""
-    _, args, (cap,) = _still_to_run_command_line("fit_loop.py")
-    assert cap <= 150
-    a = _load("fit_loop").build_parser().parse_args(args)
-    assert a.seeds == [2, 4] and a.adam == ["flat_barrier"] and a.trips == ["shared"]
-    assert a.out == "$RES/fit_widths.json" and not a.patience and a.data == "random"
-    bh = json.loads((PROFILES_BH / "fit_trace_barrier.json").read_text())["meta"]["args"]
-    assert 20_000 in a.rows and (a.capacity, a.steps_per_trip, a.epochs) == (
-        bh["capacity"],
-        bh["steps_per_trip"],
-        bh["epochs"],
+    assert sets[-1] == "compact_widths=every"
+    (bi,) = _rows(PROFILES_BI / "e50_compact_true.json")
+    assert bi["preset"] == name and bi["overrides"][:-1] == sets[:-1]
+    assert bi["overrides"][-1] == "compact_fits=true"
+    cfg = override(preset(name), sets).validate()
+    assert dataclasses.replace(cfg, compact_widths="halving") == override(
+        preset(name), bi["overrides"]
     )
+
+    # the estimate: each fit taken to last its seeds' mean epochs, a step at width w costing
+    # the card's 0.158, 0.216, 0.326 and 0.479 ms at 1, 2, 4 and 8 seeds (between them, the
+    # line through the neighbours); a phase for every stop against the halving widths
+    def cost(w):
+        return np.interp(w, [1, 2, 4, 8], [0.158, 0.216, 0.326, 0.479])
+
+    shares = []
+    for per_seed in bi["fit_epochs"]:
+        d = sorted(per_seed, reverse=True)
+        halving = every = done = 0.0
+        for w, after in [(8, 4), (4, 2), (2, 1), (1, 0)]:
+            halving += (d[after] - done) * cost(w)
+            done = d[after]
+        done = 0.0
+        for w in range(8, 0, -1):
+            every += (d[w - 1] - done) * cost(w)
+            done = d[w - 1]
+        shares.append(round(float(every / halving), 2))
+    assert shares == [0.96, 0.91, 0.94]
 
 
 def _committed_config(name: str) -> tuple[dict, object]:

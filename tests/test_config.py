@@ -1,9 +1,12 @@
 import dataclasses
 import json
+import pathlib
 
 import pytest
 
 from mbpo_jax.config import PRESETS, MBPOConfig, override, preset
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -155,6 +158,26 @@ def test_config_saved_before_moments_barrier_loads_without_it():
     assert cfg.ensemble.flat_adam  # the other saved fields keep what was saved
     assert MBPOConfig.from_dict(preset("hopper").to_dict()) == preset("hopper")
     assert MBPOConfig.from_dict({}).ensemble.moments_barrier
+
+
+def test_config_saved_before_compact_fits_loads_with_the_plain_seed_vmap():
+    saved = preset("hopper").to_dict()
+    assert saved.pop("compact_fits") is True  # today's default
+    cfg = MBPOConfig.from_dict(json.loads(json.dumps(saved)))
+    # the run it describes fitted its seeds under the plain vmap, and a rerun compiles that
+    assert cfg == override(preset("hopper"), ["compact_fits=false"])
+    assert cfg.ensemble.moments_barrier and cfg.sac.critic_input == "broadcast"
+    assert MBPOConfig.from_dict(preset("hopper").to_dict()) == preset("hopper")
+    assert MBPOConfig.from_dict({}).compact_fits
+    assert MBPOConfig.from_dict(saved).compact_widths == "halving"  # the only widths then
+    with pytest.raises(ValueError, match=r"compact_widths.*'every'.*'thirds'"):
+        override(preset("hopper"), ["compact_widths=thirds"]).validate()
+    # a committed run of session BC, saved before the field existed
+    bc = json.loads(
+        (ROOT / "benchmarks/runs/hopper_vec50_8seeds_50k_h100_session_bc/config.json").read_text()
+    )
+    bc.pop("run")  # the seeds and versions `mbpo-train` saves beside the config
+    assert not MBPOConfig.from_dict(bc).compact_fits
 
 
 def test_solver_physics_validates():

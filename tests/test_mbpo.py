@@ -276,15 +276,16 @@ def test_moments_barrier_runs_the_same_epochs(run):
     np.testing.assert_array_equal(m["model/fits"], metrics[1]["model/fits"])
 
 
-def test_compact_fits_give_the_model_phase_of_the_seed_vmap():
+def test_compact_fits_give_the_model_phase_of_the_seed_vmap(while_predicates):
     """`MBPOConfig.compact_fits`: the seeds' fits in `model_fit.fit_seeds` (widths 3, 2, 1),
     then their rollouts, give every seed the model phase of the plain seed vmap, up to
     rounding. Patience 2 and a cap of 200 epochs stop the three seeds' fits apart. (Whole
     learning epochs drift apart from that rounding through SAC and the env steps, as any two
     programs' do, `_assert_same_run`.)"""
     cfg = override(preset("point_mass"), ["ensemble.patience=2", "ensemble.max_epochs=200"])
-    plain = MBPO(cfg.validate())
-    compact = MBPO(dataclasses.replace(cfg, compact_fits=True).validate())
+    plain = MBPO(dataclasses.replace(cfg, compact_fits=False).validate())
+    compact = MBPO(cfg.validate())
+    assert compact.config.compact_fits  # the default
     state, _ = plain.train_epoch(plain.init(seeds=[0, 1, 2]))  # exploration: D_env filled
     k = jnp.int32(1)
     (want, ref), (got, m) = (
@@ -300,6 +301,15 @@ def test_compact_fits_give_the_model_phase_of_the_seed_vmap():
     # and the whole epoch compiles and runs with it
     state, m = compact.train_epoch(state)
     assert np.isfinite(np.asarray(m["model/holdout_mse"])).all()
+
+    # `compact_widths` reaches the fits: at 4 seeds "every" adds the width-3 phase to the
+    # halving widths 4, 2, 1, and with it an epoch loop holding its minibatch and holdout loops
+    def loops(widths):
+        algo = MBPO(dataclasses.replace(cfg, compact_widths=widths).validate())
+        seeds = jax.eval_shape(lambda: algo.init(seeds=[0, 1, 2, 3])).seeds
+        return len(while_predicates(jax.make_jaxpr(algo._model_phase_seeds)(seeds, k).jaxpr))
+
+    assert loops("every") - loops("halving") == 3
 
 
 def _conds_in_loop_bodies(jaxpr, length, found=None):

@@ -358,6 +358,27 @@ def test_seeds_sharing_the_trip_count_fit_as_each_seed_alone(while_predicates):
     assert predicates(model.fit) == [(2,)] * 4
 
 
+FIVE_SIZES = [200, 120, 256, 90, 160]
+
+
+def _five_seeds():
+    """Five seeds of the sizes FIVE_SIZES for `fit_seeds`, patience 1 and a high cap, so
+    their fits stop after different numbers of epochs: (config, model, (states, buffers,
+    keys), the plain seed vmap's (states, metrics))."""
+    cfg = dataclasses.replace(TINY_CFG, max_epochs=200, patience=1)
+    model = DynamicsEnsemble(cfg, 2, 1)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(FIVE_SIZES))
+    states = jax.vmap(model.init)(keys)
+    bufs = jax.tree.map(lambda *x: jnp.stack(x), *[_tiny_buffer(n) for n in FIVE_SIZES])
+    fit_keys = jax.random.split(jax.random.key(11), len(FIVE_SIZES))
+
+    def shared(state, buf, key):
+        return model.fit(state, buf, key, axis_name="s")
+
+    ref = jax.jit(jax.vmap(shared, axis_name="s"))(states, bufs, fit_keys)
+    return cfg, model, (states, bufs, fit_keys), ref
+
+
 def test_fit_seeds_narrowing_as_seeds_stop_fits_each_seed_as_the_seed_vmap_does(
     while_predicates,
 ):
@@ -366,19 +387,8 @@ def test_fit_seeds_narrowing_as_seeds_stop_fits_each_seed_as_the_seed_vmap_does(
     with no batched loop predicate: the epoch loops run per phase, not per seed."""
     from mbpo_jax import model_fit
 
-    # patience 1 and a high cap, so the seeds' fits stop after different numbers of epochs
-    cfg = dataclasses.replace(TINY_CFG, max_epochs=200, patience=1)
-    model = DynamicsEnsemble(cfg, 2, 1)
-    sizes = [200, 120, 256, 90, 160]
-    keys = jax.random.split(jax.random.PRNGKey(0), len(sizes))
-    states = jax.vmap(model.init)(keys)
-    bufs = jax.tree.map(lambda *x: jnp.stack(x), *[_tiny_buffer(n) for n in sizes])
-    fit_keys = jax.random.split(jax.random.key(11), len(sizes))
-
-    def shared(state, buf, key):
-        return model.fit(state, buf, key, axis_name="s")
-
-    ref, ref_m = jax.jit(jax.vmap(shared, axis_name="s"))(states, bufs, fit_keys)
+    cfg, model, (states, bufs, fit_keys), (ref, ref_m) = _five_seeds()
+    sizes = FIVE_SIZES
     got, m = jax.jit(functools.partial(model_fit.fit_seeds, model))(states, bufs, fit_keys)
     epochs = m["epochs"].tolist()
     assert epochs == ref_m["epochs"].tolist()
@@ -419,6 +429,40 @@ def test_fit_seeds_narrowing_as_seeds_stop_fits_each_seed_as_the_seed_vmap_does(
     assert int(m1["epochs"][0]) == int(r1["epochs"]) == epochs[0]
     assert int(m1["loop_steps"][0]) == int(r1["loop_steps"]) == epochs[0] * batches[0]
     chex.assert_trees_all_close(jax.tree.map(lambda x: x[0], got1), ref1, atol=1e-5)
+
+
+def test_fit_seeds_with_a_phase_for_every_stop_fits_each_seed_as_the_seed_vmap_does(
+    while_predicates,
+):
+    """`fit_seeds(..., schedule="every")`: the five seeds in phases of widths 5, 4, 3, 2, 1,
+    each ending as a seed stops, fit as under the plain seed vmap, in fewer minibatch steps
+    than the halving phases' 1,086 (each phase runs its seeds' largest minibatch count)."""
+    from mbpo_jax import model_fit
+
+    assert model_fit.phase_widths(8) == [8, 4, 2, 1]
+    assert model_fit.phase_widths(8, "every") == [8, 7, 6, 5, 4, 3, 2, 1]
+    assert model_fit.phase_widths(1, "every") == model_fit.phase_widths(1) == [1]
+    with pytest.raises(ValueError, match=r"phase widths.*'thirds'"):
+        model_fit.phase_widths(4, "thirds")
+    cfg, model, (states, bufs, fit_keys), (ref, ref_m) = _five_seeds()
+    fit = functools.partial(model_fit.fit_seeds, model, schedule="every")
+    got, m = jax.jit(fit)(states, bufs, fit_keys)
+    epochs = m["epochs"].tolist()
+    assert epochs == ref_m["epochs"].tolist() == [50, 95, 44, 74, 72]
+    np.testing.assert_array_equal(m["member_epochs"], ref_m["member_epochs"])
+    chex.assert_trees_all_close(got, ref, atol=1e-5)
+    # the still-training seeds' largest minibatch count over each stretch between two stops
+    batches = [-(-int(n) // cfg.batch_size) for n in m["num_train"]]
+    ends = sorted(epochs, reverse=True)
+    steps, done = 0, 0
+    for width in range(5, 0, -1):
+        end = ends[width - 1]
+        steps += (end - done) * max(b for b, e in zip(batches, epochs, strict=True) if e > done)
+        done = end
+    assert steps == 44 * 15 + 6 * 11 + 22 * 9 + 2 * 6 + 21 * 6 == 1062
+    assert m["loop_steps"].tolist() == [steps] * 5
+    predicates = while_predicates(jax.make_jaxpr(fit)(states, bufs, fit_keys).jaxpr)
+    assert set(predicates) == {()} and len(predicates) == 1 + 5 * 3, predicates
 
 
 def test_jit_and_non_jit_agree():

@@ -132,15 +132,21 @@ def _write_config(folder, config: MBPOConfig) -> None:
 
 
 def _assert_ran(
-    config: dict, quoted: MBPOConfig, critic_input: str = "shared", moments_barrier: bool = False
+    config: dict,
+    quoted: MBPOConfig,
+    critic_input: str = "shared",
+    moments_barrier: bool = False,
+    compact_fits: bool = False,
 ) -> None:
     """A committed run's config.json (less its "run" record) is `quoted` as it ran. Every run
-    committed before session BH fitted without the Adam moments' barrier, the default until
-    session BG, and all before session BG ran the critics' shared first layer, the default
+    committed before session BI fitted its seeds under the plain vmap, the default until
+    session BH; all before session BH without the Adam moments' barrier, the default until
+    session BG; and all before session BG ran the critics' shared first layer, the default
     until session BF (a config either names such a field or, older than it, loads as it)."""
     ran = MBPOConfig.from_dict({k: v for k, v in config.items() if k != "run"})
     assert ran == dataclasses.replace(
         quoted,
+        compact_fits=compact_fits,
         sac=dataclasses.replace(quoted.sac, critic_input=critic_input),
         ensemble=dataclasses.replace(quoted.ensemble, moments_barrier=moments_barrier),
     )
@@ -704,6 +710,69 @@ def test_session_bh_seeds_at_75k_and_the_rank_tests_with_them():
     assert (float(pooled.statistic), round(float(pooled.pvalue), 3)) == (103.0, 0.003)
     # no longer every float32 seed above 2,900 at 75k: two of thirteen below 2,600
     assert sum(x < 2600 for x in f32) == 2
+
+
+COMPACT_8_SEED_RUN = "benchmarks/runs/hopper_vec50_8seeds_50k_compact_h100_session_bi"
+COMPACT_1_SEED_RUN = "benchmarks/runs/hopper_vec50_1seed_50k_compact_h100_session_bi"
+
+
+def test_session_bi_runs_of_8_seeds_and_1_to_50k_give_the_quoted_figures(capsys):
+    """RESULTS.md (session BI): step 2 of "Still to run" with `compact_fits` on (8 seeds to
+    50k, session BC's seeds) and one seed of the same settings, the whole-run 8-seed ratio."""
+    tables = {}
+    for path, seeds, compiled, done, peak in [
+        (COMPACT_8_SEED_RUN, list(range(8)), 189.5, 530.1, 6.6),
+        (COMPACT_1_SEED_RUN, [0], 143.8, 308.0, 0.86),
+    ]:
+        run, config = _committed_run(path)
+        assert config["run"]["seeds"] == seeds and config["compact_fits"] is True
+        quoted = override(preset("hopper-vec50"), [*EVALS, "total_steps=50000"])
+        assert quoted.compact_fits  # the default since session BI
+        _assert_ran(config, quoted, "broadcast", moments_barrier=True, compact_fits=True)
+        _card_run(path, compiled, done, peak, epochs=50)
+        tables[path] = _tables(run, capsys)
+    for path, rows in {
+        COMPACT_8_SEED_RUN: [
+            "| r | 50000 | 2699.4, 685.6, 1784.3, 713.4, 616.7, 2437.8, 833.5, 2889.8 "
+            "| 1582.6 +- 920.8 |",
+            "| r | 50 | 50000 | 189.5 | 313.9 | 11.9 | 515.3 | 3.86 (36.4) | 8.09 (11.0) |",
+            "| r | 45 | 4.48 | 0.293 | 220.2 | 8.15 | 3.11 | 0.13 |",
+        ],
+        COMPACT_1_SEED_RUN: [
+            "| r | 50000 | 2375.9 | 2375.9 +- 0.0 | 855 |",
+            "| r | 50 | 50000 | 143.8 | 152.7 | 8.9 | 305.5 | 1.99 (37.7) | 3.69 (10.4) |",
+            "| r | 45 | 2.67 | 0.169 | -19.4 | 3.68 | 1.07 | 0.01 |",
+        ],
+    }.items():
+        assert all(row in tables[path] for row in rows), path
+    # the missed target over a whole run's first 50 epochs: 2.06x one seed's (session BC's
+    # plain vmap, the same seeds: 2.46x session AF's one seed)
+    eight, one, bc, af = (
+        _epoch_times(p)[:50]
+        for p in (COMPACT_8_SEED_RUN, COMPACT_1_SEED_RUN, EIGHT_SEED_RUN, FLOAT32_50_ENV_RUN)
+    )
+    assert [round(float(x.sum()), 1) for x in (eight, one, bc, af)] == [313.9, 152.7, 382.0, 155.2]
+    ratios = [eight.sum() / one.sum(), eight.sum() / af.sum(), eight.sum() / bc.sum()]
+    assert [round(float(x), 2) for x in ratios] == [2.06, 2.02, 0.82]
+    assert round(float(one.sum() / af.sum()), 2) == 0.98
+    # by stretches of the run: under 2x until epoch 25, then growing with the fits' share
+    stretches = [(0, 5), (5, 15), (15, 25), (25, 35), (35, 50)]
+    got = [round(float(eight[a:b].sum() / one[a:b].sum()), 2) for a, b in stretches]
+    assert got == [1.09, 1.96, 1.98, 2.03, 2.19]
+    learning = eight[5:] / one[5:]
+    assert [round(float(f(learning)), 2) for f in (np.min, np.median, np.max)] == [1.8, 2.04, 2.37]
+    # the last quarter's split: outside the fits 1.93x one seed's, the fits 2.91x
+    assert round((8.15 - 3.11) / (3.68 - 1.07), 2) == 1.93 and round(3.11 / 1.07, 2) == 2.91
+    # the same seeds as session BC's run, a program that rounds differently: no shift
+    bi, bc_returns = (_returns_at([p], 50_000) for p in (COMPACT_8_SEED_RUN, EIGHT_SEED_RUN))
+    assert round(float(mannwhitneyu(bi, bc_returns, alternative="two-sided").pvalue), 2) == 0.96
+    diffs = [a - b for a, b in zip(bi, bc_returns, strict=True)]
+    assert (round(min(diffs), 1), round(max(diffs), 1)) == (-2079.7, 1495.4)
+    # the one seed at 50k, beside session AF's seed 0
+    assert [round(x, 1) for x in _returns_at([COMPACT_1_SEED_RUN, FLOAT32_50_ENV_RUN], 50_000)] == [
+        2375.9,
+        2420.0,
+    ]
 
 
 def test_fit_steps_take_the_loops_own_count_where_recorded():
