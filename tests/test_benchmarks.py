@@ -1727,6 +1727,30 @@ def test_committed_h100_files_of_session_bi_give_the_quoted_figures():
     assert round(phased / plain, 2) == 0.78
 
 
+CPU_BI = ROOT / "benchmarks" / "runs" / "cpu_session_bi"
+
+
+def test_every_widths_files_of_session_bi_give_the_quoted_figures():
+    """RESULTS.md ("A phase for every stop, CPU", session BI): the 8-seed fit with a phase
+    for every stop against the halving phases, on this CPU, and the seed-steps that predict
+    the ratio."""
+    every = {r["trips"]: r for r in _rows(CPU_BI / "fit_every.json")}
+    (quiet,) = _rows(CPU_BI / "fit_halving_quiet.json")
+    assert quiet["trips"] == "compact" and set(every) == {"compact", "compact_every"}
+    rows = [quiet, every["compact_every"], every["compact"]]
+    assert {tuple(r["seed_epochs"]) for r in rows} == {(97, 94, 93, 106, 93, 89, 108, 89)}
+    assert {r["minibatch_steps"] for r in rows} == {108 * 7}
+    assert [round(r["fit_s"], 1) for r in rows] == [102.5, 101.3, 144.7]  # the last contended
+    assert [round(r["compile_s"], 1) for r in rows[:2]] == [131.1, 144.9]
+    assert round(rows[1]["fit_s"] / rows[0]["fit_s"], 2) == 0.99
+    compile_only = [r["compile_s"] - r["fit_s"] for r in rows[:2]]
+    assert round(compile_only[1] - compile_only[0]) == 15
+    d = sorted(quiet["seed_epochs"], reverse=True)
+    halving = d[4] * 8 + (d[2] - d[4]) * 4 + (d[1] - d[2]) * 2 + (d[0] - d[1])
+    every_steps = sum((d[w - 1] - (d[w] if w < 8 else 0)) * w for w in range(1, 9))
+    assert (halving, every_steps, round(every_steps / halving, 3)) == (780, 769, 0.986)
+
+
 def test_committed_h100_profiles_of_session_bb_give_the_quoted_figures():
     """RESULTS.md (session BB) quotes these result files; recompute its figures from them."""
     assert "H100" in (PROFILES_BB / "gpu.txt").read_text()
