@@ -129,9 +129,13 @@ def combine(paths: list[str]) -> dict:
             raise ValueError(f"{path}: no profile_epoch result rows")
         meta = results["meta"]
         for row in rows:
-            base = preset(meta["args"]["preset"])
-            if "compact_fits" not in row:  # written before compact fits were the default
-                base = dataclasses.replace(base, compact_fits=False)
+            # how the seeds' fits ran, as recorded; a row without the record was written
+            # before compact fits were the default, so ran without them unless told to
+            base = dataclasses.replace(
+                preset(meta["args"]["preset"]),
+                compact_fits=row.get("compact_fits", False),
+                compact_widths=row.get("compact_widths", "halving"),
+            )
             cfg = override(base, row["overrides"])
             labels.append(f"{path}: S={row['seeds']} {' '.join(row['overrides'])}".strip())
             ens = [o for o in row["overrides"] if o.startswith("ensemble.")]

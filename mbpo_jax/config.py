@@ -208,10 +208,8 @@ class MBPOConfig:
             # nor did it write the moments behind a barrier (the default since 2026-12-22):
             # the same values up to rounding, but a rerun should compile the step it ran
             ensemble.setdefault("moments_barrier", False)
-        if "ensemble" in d:
-            # a saved run without the key fitted its seeds under a plain vmap (the only way
-            # until 2026-12-22): the same results up to rounding, but a rerun should compile
-            # the fits it ran
+            # and a saved run without `compact_fits` fitted its seeds under the plain vmap
+            # (the only way until 2026-12-22), for the same reason
             d.setdefault("compact_fits", False)
         d["ensemble"] = _build(EnsembleConfig, ensemble)
         sac = dict(d.get("sac", {}))
