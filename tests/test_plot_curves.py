@@ -775,6 +775,17 @@ def test_session_bi_runs_of_8_seeds_and_1_to_50k_give_the_quoted_figures(capsys)
     ]
 
 
+def test_still_to_run_8_seeds_to_125k_estimate_comes_from_the_committed_runs():
+    """RESULTS.md's step 1 of "Still to run" (8 seeds to 125k): its estimate, session BI's
+    first 50 epochs plus session AF's one seed over epochs 51-125 at 2.2-2.3x."""
+    first_50 = _epoch_seconds(COMPACT_8_SEED_RUN)
+    af = _epoch_times(FLOAT32_50_ENV_RUN)
+    assert len(af) == 125 and round(float(af[50:].sum()), 1) == 341.7
+    low, high = (first_50 + r * float(af[50:].sum()) for r in (2.2, 2.3))
+    assert (round(low), round(high)) == (1066, 1100)
+    assert [round(x / float(af.sum()), 2) for x in (low, high)] == [2.14, 2.21]
+
+
 def test_fit_steps_take_the_loops_own_count_where_recorded():
     """Two seeds, two fits an epoch, the slowest seed a different one in each: seed 0 ran 10
     and 4 epochs, seed 1 4 and 10, 8 minibatches an epoch. The shared loops ran 10 + 10 epochs
