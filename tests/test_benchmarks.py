@@ -1380,6 +1380,21 @@ def test_committed_cpu_barrier_files_of_session_bf_give_the_quoted_figures():
 PROFILES_BG = ROOT / "benchmarks" / "runs" / "h100_profiles_session_bg"
 
 
+def _e50_rows(folder: Path, stem: str) -> dict[int, dict]:
+    """The 1- and 8-seed rows of a card session's whole 50-env epochs (`STEM_s1.json`,
+    `STEM_s8.json`), each checked to be `hopper-vec50` with the profiles' one override."""
+    rows = {}
+    for s in (1, 8):
+        (r,) = _rows(folder / f"{stem}_s{s}.json")
+        assert (r["preset"], r["seeds"], r["overrides"]) == (
+            "hopper-vec50",
+            s,
+            ["init_exploration_steps=1000"],
+        )
+        rows[s] = r
+    return rows
+
+
 def test_committed_h100_barrier_files_of_session_bg_give_the_quoted_figures():
     """RESULTS.md (session BG): steps 4 and 5 of "Still to run", the fit step with and without
     the Adam moments' barrier, and whole 50-env epochs of the defaults at 1 and 8 seeds."""
@@ -1427,15 +1442,7 @@ def test_committed_h100_barrier_files_of_session_bg_give_the_quoted_figures():
     # at 8 seeds per-leaf Adam without the barrier stays the fastest step of the four
     assert min((v[0], k[2]) for k, v in table.items() if k[:2] == (20_000, 8))[1] == "tree"
 
-    rows = {}
-    for s in (1, 8):
-        (r,) = _rows(PROFILES_BG / f"e50_default_s{s}.json")
-        assert (r["preset"], r["seeds"], r["overrides"]) == (
-            "hopper-vec50",
-            s,
-            ["init_exploration_steps=1000"],
-        )
-        rows[s] = r
+    rows = _e50_rows(PROFILES_BG, "e50_default")
     epochs = {s: [round(e, 2) for e in r["epoch_s_all"]] for s, r in rows.items()}
     assert epochs == {1: [2.85, 3.3, 3.31], 8: [5.66, 7.21, 9.26]}
     assert {s: r["fit_steps"] for s, r in rows.items()} == {
@@ -1474,15 +1481,7 @@ def test_committed_h100_files_of_session_bh_give_the_quoted_figures():
     defaults (the moments' barrier on) at 1 and 8 seeds, split with the fits' exact step counts,
     and the flat fit step traced by kernel with and without the barrier."""
     assert "H100" in (PROFILES_BH / "gpu.txt").read_text()
-    rows = {}
-    for s in (1, 8):
-        (r,) = _rows(PROFILES_BH / f"e50_barrier_s{s}.json")
-        assert (r["preset"], r["seeds"], r["overrides"]) == (
-            "hopper-vec50",
-            s,
-            ["init_exploration_steps=1000"],
-        )
-        rows[s] = r
+    rows = _e50_rows(PROFILES_BH, "e50_barrier")
     assert preset("hopper-vec50").ensemble.moments_barrier  # the default the files ran
     epochs = {s: [round(e, 2) for e in r["epoch_s_all"]] for s, r in rows.items()}
     assert epochs == {1: [2.84, 3.37, 3.2], 8: [5.72, 7.18, 8.72]}
