@@ -1725,6 +1725,24 @@ def test_committed_h100_files_of_session_bi_give_the_quoted_figures():
         plain += d[0] * cost[8]
     assert round(phased / plain, 2) == 0.78
 
+    # what is left, by estimate: Adam's update in one pass over 7 arrays of 28.8 MB at the
+    # parameter update's 3.0 TB/s, against session BH's two fusions at 8 seeds
+    trace = json.loads((PROFILES_BH / "fit_trace_barrier.json").read_text())["rows"]
+    (bh8,) = [r for r in trace if (r["seeds"], r["adam"]) == (8, "flat_barrier")]
+    kernels = {k["name"]: k["total_us"] for k in bh8["traced_kernels_per_step"]}
+    now = kernels["loop_concatenate_fusion"] + kernels["loop_select_fusion"]
+    one_pass = 7 * 8 * 7 * 128_448 * 4 / 1e6 / 3.0
+    saved = (now - one_pass) / (1e3 * bh8["ms_per_step"])
+    assert (round(now, 1), round(one_pass, 1), round(saved, 3)) == (104.6, 67.1, 0.078)
+    # on session BI's last-quarter epochs (fits 3.11 of 8.15 s at 8 seeds), and 2% of one
+    # seed's step on its fits (1.07 of 3.68 s)
+    eight, one = saved * 3.11 / 8.15, 0.02 * 1.07 / 3.68
+    assert (round(eight, 2), round(one, 3), round(1 - (1 - eight) / (1 - one), 3)) == (
+        0.03,
+        0.006,
+        0.024,
+    )
+
 
 CPU_BI = ROOT / "benchmarks" / "runs" / "cpu_session_bi"
 
