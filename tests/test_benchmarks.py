@@ -1742,6 +1742,14 @@ def test_committed_h100_files_of_session_bi_give_the_quoted_figures():
         0.006,
         0.024,
     )
+    # revised (session BJ): the parameters are a tree, so the one pass also reads and writes
+    # them flat, 2 more passes of 28.8 MB; the one seed's saving scaled alike
+    slices = 2 * 8 * 7 * 128_448 * 4 / 1e6 / 3.0
+    revised = (now - one_pass - slices) / (1e3 * bh8["ms_per_step"])
+    eight = revised * 3.11 / 8.15
+    one *= (now - one_pass - slices) / (now - one_pass)
+    assert (round(slices), round(revised, 3), round(eight, 3)) == (19, 0.038, 0.015)
+    assert round(1 - (1 - eight) / (1 - one), 3) == 0.012
 
 
 CPU_BI = ROOT / "benchmarks" / "runs" / "cpu_session_bi"

@@ -1196,3 +1196,53 @@ def test_committed_50_env_run_gives_the_quoted_epoch_times():
     evals = [r for r in records if "eval/length_mean" in r]
     assert [r["eval/length_mean"][0] for r in evals][2:] == [1000.0] * 3
     assert round(evals[-1]["eval/return_std"][0], 1) == 3.4
+
+
+def _readme_section(title: str) -> str:
+    """The text of README.md's section `## title`, up to the next section."""
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "README.md")
+    with open(path) as f:
+        return f.read().split(f"\n## {title}\n")[1].split("\n## ")[0]
+
+
+def test_readme_results_table_matches_its_committed_runs():
+    """Each row of README.md's results table: its preset, seed count, wall-clock, compile and
+    eval return at 125k recomputed from the run directory it names."""
+    rows = [
+        [c.strip() for c in line.strip().strip("|").split("|")]
+        for line in _readme_section("Results on one H100").splitlines()
+        if line.startswith("| `hopper")
+    ]
+    assert len(rows) == 5
+    finals = {}
+    for name, seeds, clock, returns, directory in rows:
+        run, config = _committed_run("benchmarks/runs/" + directory.strip("`"))
+        quoted = preset(name.split("`")[1])
+        assert (config["num_envs"], config["physics"]) == (quoted.num_envs, quoted.physics)
+        assert config["total_steps"] == 125_000 and len(config["run"]["seeds"]) == int(seeds)
+        (log,) = [n for n in os.listdir(run) if n.endswith(".log")]
+        with open(os.path.join(run, log)) as f:
+            text = f.read()
+        done = float(text.split("mbpo-train: done in ")[1].split("s;")[0])
+        compiled = text.split("compiled the epoch and the evaluation in ")[1].split("s")[0]
+        total, _, compile_part = clock.partition(" (")
+        if total.endswith(" min"):
+            assert f"{done / 60:.1f} min" == total
+        else:
+            assert f"{done:.1f} s" == total
+        assert compile_part == f"{compiled} s)"
+        records = plot_curves.read_records(os.path.join(run, "metrics.jsonl"))
+        assert records[-1]["env_steps"] == 125_000
+        last = np.asarray(records[-1]["eval/return_mean"])
+        finals[directory] = last
+        # the population std over the seeds, as the tables print it; session S's figure is
+        # quoted to whole numbers
+        decimals = 0 if returns.split(" ")[0].count(".") == 0 else 1
+        figure = f"{last.mean():,.{decimals}f}"
+        if len(last) > 1:
+            figure += f" +- {last.std():,.{decimals}f}"
+        assert returns.startswith(figure), (directory, figure, returns)
+    pooled = np.concatenate(
+        [finals["`hopper_vec50_4seeds_125k_h100_session_az`"], finals[rows[1][-1]]]
+    )
+    assert f"with the four above, {pooled.mean():,.1f} +- {pooled.std():,.1f}" in rows[1][3]
