@@ -1246,3 +1246,25 @@ def test_readme_results_table_matches_its_committed_runs():
         [finals["`hopper_vec50_4seeds_125k_h100_session_az`"], finals[rows[1][-1]]]
     )
     assert f"with the four above, {pooled.mean():,.1f} +- {pooled.std():,.1f}" in rows[1][3]
+
+
+def test_readme_options_table_names_real_fields_with_their_defaults():
+    """README.md's speed options: every field it names exists, with the default it states, and
+    `--set` takes the alternative it describes."""
+    rows = [
+        [c.strip() for c in line.strip().strip("|").split("|")]
+        for line in _readme_section("Speed and precision options").splitlines()
+        if line.startswith("| `")
+    ]
+    assert len(rows) == 8
+    config = MBPOConfig()
+    for names, default, *_ in rows:
+        for name in names.split(" alone")[0].split(", "):
+            field = name.strip("`")
+            value = config
+            for part in field.split("."):
+                value = getattr(value, part)
+            stated = default.strip("`")
+            assert str(value).lower() == stated, (field, value, stated)
+    changed = override(config, ["compact_widths=every", "sac.critic_input=shared"])
+    assert (changed.compact_widths, changed.sac.critic_input) == ("every", "shared")
