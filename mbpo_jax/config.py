@@ -14,10 +14,15 @@ from typing import Any
 
 from mbpo_jax import model_fit
 from mbpo_jax.dynamics import EnsembleConfig
+from mbpo_jax.exploration import MAXConfig
 from mbpo_jax.sac import SACConfig
 
 # `MBPOConfig.rollout_elites` -> the ensemble's step mode for branched rollouts
 ROLLOUT_ELITES = {"stratified": "stratified_elite", "independent": "random_elite"}
+# `MBPOConfig.init_exploration`: who acts before learning starts
+INIT_EXPLORATION = ("random", "max")
+# the nested configurations `override` reaches as PREFIX.NAME
+COMPONENTS = ("ensemble", "sac", "exploration")
 
 
 @dataclass(frozen=True)
@@ -30,7 +35,10 @@ class MBPOConfig:
         num_envs: parallel environments per seed (the paper: 1).
         episode_length: time limit of training and evaluation episodes.
         steps_per_epoch: environment transitions per epoch (per seed, all envs together).
-        init_exploration_steps: transitions of a uniform random policy before learning starts.
+        init_exploration_steps: transitions before learning starts, which train the model only.
+        init_exploration: who acts in them: "random" (uniform actions, MBPO) or "max" (MAX's
+            explorer after `exploration.random_steps` random ones; paper 001, section IV-B;
+            `mbpo_jax/exploration.py`). "max" needs exploration to end on a fit boundary.
         model_train_freq: transitions between two model fits (each followed by fresh rollouts).
         rollout_batch_size: branched rollouts started per model fit.
         retain_epochs: epochs of model rollouts D_model keeps (its capacity is
@@ -59,7 +67,8 @@ class MBPOConfig:
         rollout_schedule: (start epoch, end epoch, min k, max k), truncated linear in the epoch.
     Components:
         ensemble: dynamics-model configuration.
-        sac: SAC configuration.
+        sac: SAC configuration (the task policy's, and MAX's explorers').
+        exploration: MAX's configuration (read only when `init_exploration == "max"`).
     """
 
     env: str = "hopper"
@@ -80,10 +89,12 @@ class MBPOConfig:
     rollout_elites: str = "stratified"
     compact_fits: bool = True
     compact_widths: str = "halving"
+    init_exploration: str = "random"
     real_ratio: float = 0.05
     rollout_schedule: tuple[int, int, int, int] = (20, 150, 1, 15)
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
     sac: SACConfig = field(default_factory=SACConfig)
+    exploration: MAXConfig = field(default_factory=MAXConfig)
 
     # --- derived sizes --------------------------------------------------------------------
     @property
@@ -182,6 +193,26 @@ class MBPOConfig:
             )
         if self.rollout_batch_size > self.model_capacity:
             raise ValueError("rollout_batch_size exceeds the model buffer capacity")
+        if self.init_exploration not in INIT_EXPLORATION:
+            raise ValueError(
+                f"init_exploration: must be one of {list(INIT_EXPLORATION)}, got "
+                f"{self.init_exploration!r}"
+            )
+        if self.init_exploration == "max":
+            if self.init_exploration_steps % self.model_train_freq:
+                raise ValueError(
+                    f"init_exploration: 'max' re-learns its explorer at each fit, so "
+                    f"init_exploration_steps={self.init_exploration_steps} must be a multiple "
+                    f"of model_train_freq={self.model_train_freq}"
+                )
+            if not self.ensemble.probabilistic:
+                raise ValueError(
+                    "init_exploration: 'max' needs a probabilistic ensemble (its utility is a "
+                    "divergence between the members' Gaussians)"
+                )
+            self.exploration.validate(
+                self.model_train_freq, self.init_exploration_steps, self.model_capacity
+            )
         self.ensemble.validate()
         self.sac.validate()
         return self
@@ -218,6 +249,7 @@ class MBPOConfig:
             # (the only layout until 2026-12-22); the parameters are the same either way
             sac.setdefault("critic_input", "shared")
         d["sac"] = _build(SACConfig, sac)
+        d["exploration"] = _build(MAXConfig, dict(d.get("exploration", {})))
         d["env_options"] = tuple(tuple(p) for p in d.get("env_options", ()))
         d["rollout_schedule"] = tuple(d.get("rollout_schedule", cls.rollout_schedule))
         return _build(cls, d)
@@ -258,7 +290,8 @@ def _coerce(value: str, current: Any) -> Any:
 
 
 def override(config: MBPOConfig, assignments: list[str]) -> MBPOConfig:
-    """Applies `field=value` / `ensemble.field=value` / `sac.field=value` overrides.
+    """Applies `field=value` / `ensemble.field=value` / `sac.field=value` /
+    `exploration.field=value` overrides.
 
     Raises:
         ValueError: unknown field (the message lists the valid ones) or a malformed value.
@@ -270,11 +303,14 @@ def override(config: MBPOConfig, assignments: list[str]) -> MBPOConfig:
         parts = path.strip().split(".")
         if len(parts) == 1:
             config = _replace(config, parts[0], value)
-        elif len(parts) == 2 and parts[0] in ("ensemble", "sac"):
+        elif len(parts) == 2 and parts[0] in COMPONENTS:
             sub = _replace(getattr(config, parts[0]), parts[1], value)
             config = dataclasses.replace(config, **{parts[0]: sub})
         else:
-            raise ValueError(f"override {item!r}: fields are NAME, ensemble.NAME or sac.NAME")
+            raise ValueError(
+                f"override {item!r}: fields are NAME or one of "
+                f"{', '.join(c + '.NAME' for c in COMPONENTS)}"
+            )
     return config
 
 

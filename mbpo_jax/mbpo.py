@@ -35,7 +35,7 @@ from brax.envs.base import Env, State
 from flax import struct
 
 import envs
-from mbpo_jax import model_fit, replay
+from mbpo_jax import exploration, model_fit, replay
 from mbpo_jax.config import ROLLOUT_ELITES, MBPOConfig
 from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleState
 from mbpo_jax.evaluation import Episodes, run_episodes
@@ -214,8 +214,51 @@ class MBPO:
         metrics = {f"rollout/{n}": _scalar(v) for n, v in roll._asdict().items()}
         return s.replace(model_buffer=model_buffer), metrics
 
-    def _env_phase(self, seeds: SeedState, explore: jax.Array) -> tuple[SeedState, Metrics]:
+    def _max_phase_seeds(self, seeds: SeedState) -> tuple[SeedState, tuple[Any, Metrics]]:
+        """MAX's re-learning (`init_exploration="max"`): fit every seed's ensemble to D_env,
+        then train a fresh explorer in its exploration MDP (`exploration.learn_explorer`).
+
+        Takes and returns the seed-batched states [S, ...]; D_model serves as the imagined
+        transitions' buffer and comes back empty.
+
+        Returns:
+            (seeds, (the explorers' policy parameters [S, ...], metrics "max/..." [S])).
+        """
+        cfg = self.config
+        keys = jax.vmap(lambda key: jax.random.split(key, 3))(seeds.key)
+        if cfg.compact_fits:
+            model_states, fit_m = model_fit.fit_seeds(
+                self.model, seeds.model, seeds.env_buffer, keys[:, 1], cfg.compact_widths
+            )
+            seeds, fit_m = seeds.replace(model=model_states), jax.vmap(_model_metrics)(fit_m)
+        else:
+            seeds, fit_m = jax.vmap(self._fit, axis_name=SEED_AXIS)(seeds, keys[:, 1])
+
+        def learn(s: SeedState, key: jax.Array):
+            return exploration.learn_explorer(
+                self.model,
+                s.model,
+                self.sac,
+                s.env_buffer,
+                s.model_buffer,
+                self.env.termination_fn,
+                key,
+                cfg.exploration,
+            )
+
+        agents, buffers, explorer_m = jax.vmap(learn)(seeds, keys[:, 2])
+        metrics = {f"max/fit_{n}": fit_m[f"model/{n}"] for n in ("holdout_mse", "epochs")}
+        metrics.update({f"max/{n}": v for n, v in explorer_m._asdict().items()})
+        seeds = seeds.replace(model_buffer=buffers, key=keys[:, 0])
+        return seeds, (agents.policy_params, metrics)
+
+    def _env_phase(
+        self, seeds: SeedState, explore: jax.Array, explorer: tuple[Any, jax.Array] | None = None
+    ) -> tuple[SeedState, Metrics]:
         """Algorithm 2 lines 4-5: one step of every training environment of every seed.
+
+        Exploring steps act uniformly at random or, given `explorer` = (MAX explorers' policy
+        parameters [S, ...], bool scalar "use them"), with those explorers' stochastic actions.
 
         Takes the seed-batched states [S, ...]. The S * num_envs environments are stepped as one
         flat batch rather than under a vmap over seeds: the auto-reset's `lax.cond` ("did any
@@ -231,6 +274,12 @@ class MBPO:
         random_action = jax.vmap(
             lambda k: jax.random.uniform(k, policy_action.shape[1:], minval=-1, maxval=1)
         )(keys[:, 2])
+        if explorer is not None:
+            explorer_params, use = explorer
+            explorer_action = jax.vmap(lambda p, o, k: self.sac.act(p, o, k, False))(
+                explorer_params, obs, keys[:, 1]
+            )
+            random_action = jnp.where(use, explorer_action, random_action)
         action = jnp.where(explore, random_action, policy_action)
         n = self.config.num_envs
         # explicit sizes: some MJX leaves are empty ([.., 0, ..]), which -1 cannot resolve
@@ -382,6 +431,8 @@ class MBPO:
         the epoch's chunks.
         """
         cfg = self.config
+        if cfg.init_exploration != "random":  # `MBPOConfig.validate` keeps MAX chunked
+            raise ValueError("init_exploration='max' needs the chunked epoch")
 
         def step_fn(carry, _):
             seeds, step = carry
@@ -423,8 +474,9 @@ class MBPO:
 
             return jax.lax.scan(step_fn, light, None, length=chunk)
 
-        def explore_steps(light, fixed):
-            light, env_m = run_steps(lambda s: self._env_phase(s, jnp.bool_(True)), light, fixed)
+        def explore_steps(light, fixed, explorer=None):
+            phase = lambda s: self._env_phase(s, jnp.bool_(True), explorer)
+            light, env_m = run_steps(phase, light, fixed)
             return light, (env_m, sac_zeros)
 
         def learn_step(s):
@@ -432,7 +484,8 @@ class MBPO:
             s, sac_m = jax.vmap(self._sac_phase)(s)
             return s, (env_m, sac_m)
 
-        def learn_steps(light, fixed):
+        def learn_steps(light, fixed, explorer=None):
+            del explorer
             return run_steps(learn_step, light, fixed)
 
         _, (_, sac_shape) = jax.eval_shape(
@@ -448,19 +501,33 @@ class MBPO:
             k = rollout_length(cfg.rollout_schedule, learned // cfg.steps_per_epoch)
             # learning chunks start on a fit (Algorithm 2 line 3), as the per-step loop does
             seeds, model_m = _cond(~explore, self._model_phase_seeds, seeds, k)
+            explorer, max_m = (), {}
+            if use_max:  # MAX's exploring chunks start on a fit and a new explorer
+                max_now = explore & (transitions >= cfg.exploration.random_steps)
+                seeds, (params, max_m) = _cond(max_now, self._max_phase_seeds, seeds)
+                explorer = ((params, max_now),)
+                max_m = {**max_m, "max/fits": jnp.broadcast_to(max_now, (num_seeds,))}
             fixed = {"model_buffer": seeds.model_buffer, "model": seeds.model}
             light = seeds.replace(model_buffer=None, model=None)
-            light, (env_m, sac_m) = jax.lax.cond(explore, explore_steps, learn_steps, light, fixed)
+            light, (env_m, sac_m) = jax.lax.cond(
+                explore, explore_steps, learn_steps, light, fixed, *explorer
+            )
             learn = (~explore).astype(jnp.float32)
-            return (light.replace(**fixed), step + chunk), (model_m, env_m, sac_m, learn)
+            return (light.replace(**fixed), step + chunk), (model_m, env_m, sac_m, learn, max_m)
 
-        (seeds, step), (model_m, env_m, sac_m, learn) = jax.lax.scan(
+        use_max = cfg.init_exploration == "max"
+        num_seeds = state.num_seeds
+        (seeds, step), (model_m, env_m, sac_m, learn, max_m) = jax.lax.scan(
             chunk_fn, (state.seeds, state.step), None, length=num_chunks
         )
         # env and SAC metrics back to the per-step layout [T, ...]; the model's stay per chunk
         # ([C, ...], one fit per learning chunk), which is all their masked mean needs
         steps = lambda x: x.reshape(num_chunks * chunk, *x.shape[2:])
         flags = {"fit": learn, "learn": jnp.repeat(learn, chunk)}
+        if use_max:
+            # the MAX metrics per chunk ([C, S]), averaged over the chunks that re-learnt
+            flags["max"] = max_m.pop("max/fits")[:, 0].astype(jnp.float32)
+            model_m = {**model_m, **max_m}
         per_step = (jax.tree.map(steps, env_m), jax.tree.map(steps, sac_m))
         return seeds, step, (model_m, *per_step, flags)
 
@@ -470,7 +537,10 @@ class MBPO:
         env_m and sac_m are per step ([T, S, ...]) with `flags["learn"]` [T]; model_m has one
         row per possible fit ([T, ...] or [C, ...]) matching `flags["fit"]`.
         """
+        max_m = {n: model_m.pop(n) for n in list(model_m) if n.startswith("max/")}
         metrics = _masked_mean(model_m, flags["fit"])
+        if max_m:
+            metrics.update(_masked_mean(max_m, flags["max"]))
         metrics.update(_masked_mean(sac_m, flags["learn"]))
         episodes = env_m["train/episodes"].sum(0)
         metrics["train/episodes"] = episodes
@@ -480,6 +550,8 @@ class MBPO:
         metrics["buffer/env_size"] = seeds.env_buffer.size.astype(jnp.float32)
         metrics["buffer/model_size"] = seeds.model_buffer.size.astype(jnp.float32)
         metrics["model/fits"] = jnp.broadcast_to(flags["fit"].sum(), episodes.shape)
+        if "max" in flags:
+            metrics["max/fits"] = jnp.broadcast_to(flags["max"].sum(), episodes.shape)
         new_state = TrainState(seeds=seeds, step=step, epoch=state.epoch + 1)
         return new_state, metrics
 

@@ -183,3 +183,35 @@ def test_config_saved_before_compact_fits_loads_with_the_plain_seed_vmap():
 def test_solver_physics_validates():
     cfg = dataclasses.replace(preset("hopper"), physics="solver 4:1").validate()
     assert cfg.physics == "solver 4:1"
+
+
+MAX = ["init_exploration=max", "init_exploration_steps=5000", "exploration.random_steps=1000"]
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["init_exploration=curious"], r"init_exploration: must be one of \['random', 'max'\]"),
+        (["exploration.random_steps=300"], "random_steps: 300 is not a multiple of model_train"),
+        (["exploration.random_steps=5000"], "random_steps: 5000 leaves no MAX steps"),
+        (["init_exploration_steps=5100"], "must be a multiple of model_train_freq=250"),
+        (["ensemble.probabilistic=false"], "needs a probabilistic ensemble"),
+        (["exploration.horizon=0"], "exploration.horizon: must be positive"),
+        (["exploration.rollout_batch_size=9000000"], "exceeds the model buffer's capacity"),
+    ],
+)
+def test_max_exploration_validates_with_a_clear_error(extra, message):
+    assert override(preset("hopper"), MAX).validate().exploration.random_steps == 1000
+    with pytest.raises(ValueError, match=message):
+        override(preset("hopper"), [*MAX, *extra]).validate()
+
+
+def test_max_settings_round_trip_and_old_configs_explore_at_random():
+    cfg = override(preset("hopper"), [*MAX, "exploration.horizon=5"]).validate()
+    assert MBPOConfig.from_dict(json.loads(cfg.to_json())) == cfg
+    saved = preset("hopper").to_dict()
+    del saved["init_exploration"], saved["exploration"]  # a run saved before MAX existed
+    old = MBPOConfig.from_dict(json.loads(json.dumps(saved)))
+    assert old == preset("hopper") and old.init_exploration == "random"
+    with pytest.raises(ValueError, match="unknown MAXConfig field 'bogus'"):
+        override(preset("hopper"), ["exploration.bogus=1"])

@@ -373,3 +373,66 @@ def test_exploration_off_the_fit_grid_decides_per_step():
         fits.append(float(m["model/fits"][0]))
     assert fits == [0.0, 2.0]
     assert int(state.seeds.model_buffer.size[0]) > 0
+
+
+def test_max_exploration_gathers_the_models_data_and_leaves_the_policy_alone(run):
+    """`init_exploration="max"` on the fixture's seeds: its first 50 transitions are the
+    random run's (the same keys), the next 50 come from an explorer re-learnt after a fit, the
+    task policy does not move while exploring, and no imagined transition is left in D_model
+    when learning starts."""
+    _, states, metrics = run
+    cfg = override(
+        preset("point_mass"),
+        [
+            "init_exploration=max",
+            "exploration.random_steps=50",
+            "exploration.rollout_batch_size=64",
+            "exploration.horizon=2",
+            "exploration.rounds=2",
+            "exploration.updates_per_round=5",
+        ],
+    ).validate()
+    algo = MBPO(cfg)
+    state = algo.init(seeds=[0, 1])
+    explored, m1 = algo.train_epoch(state)
+    explored_copy, m1 = _copy(explored), jax.device_get(m1)
+    learnt, m2 = algo.train_epoch(explored)
+    m2 = jax.device_get(m2)
+    random_buf, max_buf = states[1].seeds.env_buffer, explored_copy.seeds.env_buffer
+    assert (int(max_buf.size[0]), int(random_buf.size[0])) == (100, 100)
+    for a, b in zip(jax.tree.leaves(max_buf.data), jax.tree.leaves(random_buf.data), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_array_equal(a[:, :50], b[:, :50])
+    acted = np.asarray(max_buf.data.action[:, 50:100])
+    assert not np.allclose(acted, np.asarray(random_buf.data.action[:, 50:100]))
+    assert np.all(np.abs(acted) <= 1.0)
+    # the task policy and its critics are the fresh init's: exploration trains the model only
+    for a, b in zip(
+        jax.tree.leaves(explored_copy.seeds.sac), jax.tree.leaves(states[0].seeds.sac), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.asarray(explored_copy.seeds.model_buffer.size) == 0)
+    np.testing.assert_array_equal(m1["max/fits"], [1.0, 1.0])
+    assert np.all(m1["max/utility"] > 0) and np.all(np.isfinite(m1["max/critic_loss"]))
+    assert np.all(np.isfinite(m1["max/fit_holdout_mse"]))
+    assert np.all(m1["model/fits"] == 0) and np.all(np.isnan(m1["model/holdout_mse"]))
+    # then MBPO learns as usual, and the MAX metrics are absent (NaN) from its epochs
+    np.testing.assert_array_equal(m2["model/fits"], [2.0, 2.0])
+    np.testing.assert_array_equal(m2["max/fits"], [0.0, 0.0])
+    assert np.all(np.isnan(m2["max/utility"]))
+    assert np.all(np.isfinite(m2["sac/critic_loss"])) and np.all(learnt.seeds.model_buffer.size > 0)
+    assert algo._train_epoch_jit._cache_size() == 1
+    assert "max/fits" not in metrics[0]  # a random run logs no MAX metrics
+    # exploring steps act with the explorer's stochastic actions when told to use it
+    seeds = algo.init(seeds=[0, 1]).seeds
+    explorer = jax.vmap(algo.sac.init)(jax.random.split(jax.random.PRNGKey(9), 2)).policy_params
+    phase = jax.jit(lambda s, use: algo._env_phase(s, jnp.bool_(True), (explorer, use)))
+    keys = jax.vmap(lambda k: jax.random.split(k, 3))(seeds.key)
+    want = jax.vmap(lambda p, o, k: algo.sac.act(p, o, k, False))(
+        explorer, seeds.env_state.obs, keys[:, 1]
+    )
+    used, _ = phase(seeds, jnp.bool_(True))
+    # one environment per seed: its action is row 0 of each seed's D_env
+    np.testing.assert_allclose(used.env_buffer.data.action[:, 0], want[:, 0], rtol=1e-6, atol=1e-6)
+    unused, _ = phase(algo.init(seeds=[0, 1]).seeds, jnp.bool_(False))
+    assert not np.allclose(unused.env_buffer.data.action[:, 0], want[:, 0])
