@@ -123,3 +123,36 @@ def test_first_line_names_the_physics_before_the_compile(tmp_path, monkeypatch, 
     with pytest.raises(RuntimeError, match="compile reached"):
         main([*QUICK, "--total-steps", "100", "--out", str(tmp_path / "run")])
     assert "mbpo-train: point_mass (faithful physics), 1 seed(s)" in capsys.readouterr().out
+
+
+def test_readme_ablation_commands_build_the_configurations_they_name():
+    """README.md's "The papers' ablations": each command parses and validates, and differs
+    from its preset in exactly the fields the ablation varies."""
+    import dataclasses
+    import shlex
+
+    from mbpo_jax.config import preset
+    from scripts.train import _resolve_config, build_parser
+
+    readme = _text(os.path.dirname(__file__), os.pardir, "README.md")
+    section = readme.split("\n## The papers' ablations\n")[1].split("\n## ")[0]
+    commands = section.replace("\\\n", " ").splitlines()
+    commands = [shlex.split(c)[1:] for c in commands if c.strip().startswith("mbpo-train")]
+    configs = [_resolve_config(build_parser().parse_args(c))[0] for c in commands]
+    base = dataclasses.asdict(preset("hopper"))
+
+    def changed(config):
+        got = dataclasses.asdict(config)
+        flat = {k: v for k, v in got.items() if k not in ("ensemble", "sac") and v != base[k]}
+        flat.update(
+            {f"ensemble.{k}": v for k, v in got["ensemble"].items() if v != base["ensemble"][k]}
+        )
+        assert got["sac"] == base["sac"]
+        return flat
+
+    assert [changed(c) for c in configs] == [
+        {"ensemble.hidden_sizes": (512, 512, 512, 512)},
+        {"ensemble.num_members": 16},
+        {"ensemble.num_members": 16, "ensemble.num_elites": 16},
+        {"init_exploration": "max", "init_exploration_steps": 10_000},
+    ]
