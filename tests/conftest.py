@@ -107,3 +107,43 @@ def _while_predicate_shapes(jaxpr) -> list[tuple[int, ...]]:
 def while_predicates():
     """`fn(jaxpr) -> [shape, ...]`: the predicate shapes of its while loops (see above)."""
     return _while_predicate_shapes
+
+
+def _tiny_branching(obs, act, members, hidden, sac_config, model_capacity):
+    """A small ensemble (untrained, 2 elites), a SAC agent and the two buffers branched
+    rollouts read and write: D_env of 64 random states whose next states equal them, and an
+    empty D_model of `model_capacity` rows."""
+    import jax.numpy as jnp
+
+    from mbpo_jax import replay
+    from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
+    from mbpo_jax.sac import SAC
+    from mbpo_jax.types import Transition
+
+    model = DynamicsEnsemble(
+        EnsembleConfig(num_members=members, num_elites=2, hidden_sizes=hidden, weight_decays=None),
+        obs,
+        act,
+    )
+    example = Transition(jnp.zeros(obs), jnp.zeros(act), jnp.float32(0), jnp.zeros(obs),
+                         jnp.float32(0))  # fmt: skip
+    data = jax.random.normal(jax.random.PRNGKey(0), (64, obs))
+    env_buf = replay.insert(
+        replay.init(example, 64),
+        Transition(data, jnp.zeros((64, act)), jnp.zeros(64), data, jnp.zeros(64)),
+    )
+    model_state = model.init(jax.random.PRNGKey(1))
+    return (
+        model,
+        model_state,
+        SAC(sac_config, obs, act),
+        env_buf,
+        replay.init(example, model_capacity),
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_branching():
+    """`fn(obs, act, members, hidden, sac_config, model_capacity)` -> (model, model_state,
+    sac, env_buf, model_buf): the setup of the rollout and exploration tests (see above)."""
+    return _tiny_branching

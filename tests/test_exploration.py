@@ -9,10 +9,8 @@ import numpy as np
 import pytest
 
 from mbpo_jax import replay
-from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
 from mbpo_jax.exploration import MAXConfig, imagine, jensen_renyi_divergence, learn_explorer
-from mbpo_jax.sac import SAC, SACConfig
-from mbpo_jax.types import Transition
+from mbpo_jax.sac import SACConfig
 
 
 def _renyi2_by_quadrature(means, variances, grid):
@@ -77,29 +75,22 @@ def test_jensen_renyi_divergence_ignores_the_units_of_each_dimension():
 OBS, ACT = 2, 1
 
 
-def _setup(members=4, hidden=(16,)):
-    model = DynamicsEnsemble(
-        EnsembleConfig(num_members=members, num_elites=2, hidden_sizes=hidden, weight_decays=None),
-        OBS,
-        ACT,
-    )
-    sac = SAC(SACConfig(hidden_sizes=(16,), batch_size=32), OBS, ACT)
-    example = Transition(jnp.zeros(OBS), jnp.zeros(ACT), jnp.float32(0), jnp.zeros(OBS),
-                         jnp.float32(0))  # fmt: skip
-    env_buf = replay.init(example, 64)
-    data = jax.random.normal(jax.random.PRNGKey(0), (64, OBS))
-    env_buf = replay.insert(
-        env_buf, Transition(data, jnp.zeros((64, ACT)), jnp.zeros(64), data, jnp.zeros(64))
-    )
-    return model, model.init(jax.random.PRNGKey(1)), sac, env_buf, replay.init(example, 500)
+@pytest.fixture
+def setup(tiny_branching):
+    def make(members=4, hidden=(16,)):
+        return tiny_branching(
+            OBS, ACT, members, hidden, SACConfig(hidden_sizes=(16,), batch_size=32), 500
+        )
+
+    return make
 
 
 def _never(obs, action, next_obs):
     return jnp.zeros(obs.shape[:-1], bool)
 
 
-def test_imagined_transitions_are_rewarded_by_the_members_divergence():
-    model, ms, sac, env_buf, buf = _setup()
+def test_imagined_transitions_are_rewarded_by_the_members_divergence(setup):
+    model, ms, sac, env_buf, buf = setup()
     params = sac.init(jax.random.PRNGKey(3)).policy_params
     # episodes end once the first coordinate is positive: those rollouts stop there
     ends = lambda obs, action, next_obs: next_obs[..., 0] > 0.0
@@ -125,8 +116,8 @@ def test_imagined_transitions_are_rewarded_by_the_members_divergence():
     np.testing.assert_array_equal(np.asarray(again.data.reward), np.asarray(out.data.reward))
 
 
-def test_learn_explorer_leaves_no_imagined_data_and_repeats_for_a_key():
-    model, ms, sac, env_buf, buf = _setup()
+def test_learn_explorer_leaves_no_imagined_data_and_repeats_for_a_key(setup):
+    model, ms, sac, env_buf, buf = setup()
     config = MAXConfig(rollout_batch_size=16, horizon=2, rounds=2, updates_per_round=3)
     run = jax.jit(lambda b, key: learn_explorer(model, ms, sac, env_buf, b, _never, key, config))
     filled = replay.insert(buf, jax.tree.map(lambda x: x[:10], env_buf.data))
@@ -143,11 +134,11 @@ def test_learn_explorer_leaves_no_imagined_data_and_repeats_for_a_key():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_explorer_seeks_the_actions_where_the_members_disagree():
+def test_explorer_seeks_the_actions_where_the_members_disagree(setup):
     """A small problem with a known answer: for this untrained ensemble the members disagree
     most at the action -1 (utility 0.0216 against 0.0090 at 0 and 0.0123 at +1, averaged over
     D_env's states), so the explorer should learn to push its actions there."""
-    model, ms, sac, env_buf, buf = _setup(members=5, hidden=(32,))
+    model, ms, sac, env_buf, buf = setup(members=5, hidden=(32,))
     obs = env_buf.data.obs
     utility = lambda a: jensen_renyi_divergence(*[x[..., :OBS] for x in model.predict(ms, obs, a)])
     at = {a: float(utility(jnp.full((64, ACT), a)).mean()) for a in (-1.0, 0.0, 1.0)}

@@ -5,11 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbpo_jax import replay
-from mbpo_jax.dynamics import DynamicsEnsemble, EnsembleConfig
 from mbpo_jax.rollout import branched_rollout, rollout_length
-from mbpo_jax.sac import SAC, SACConfig
-from mbpo_jax.types import Transition
+from mbpo_jax.sac import SACConfig
 
 
 @pytest.mark.parametrize(
@@ -32,28 +29,22 @@ def test_rollout_length_schedule(schedule, epoch, expected):
     assert int(jax.jit(rollout_length, static_argnums=0)(schedule, jnp.int32(epoch))) == expected
 
 
-def _setup(batch=16, obs=2, act=1):
-    model = DynamicsEnsemble(
-        EnsembleConfig(num_members=3, num_elites=2, hidden_sizes=(8,), weight_decays=None), obs, act
-    )
-    sac = SAC(SACConfig(hidden_sizes=(8,)), obs, act)
-    example = Transition(jnp.zeros(obs), jnp.zeros(act), jnp.float32(0), jnp.zeros(obs),
-                         jnp.float32(0))  # fmt: skip
-    env_buf = replay.init(example, 64)
-    data = jax.random.normal(jax.random.PRNGKey(0), (64, obs))
-    env_buf = replay.insert(
-        env_buf, Transition(data, jnp.zeros((64, act)), jnp.zeros(64), data, jnp.zeros(64))
-    )
-    model_buf = replay.init(example, 1000)
-    key = jax.random.PRNGKey(1)
-    return model, model.init(key), sac, sac.init(key), env_buf, model_buf
+@pytest.fixture
+def setup(tiny_branching):
+    def make():
+        model, ms, sac, env_buf, model_buf = tiny_branching(
+            2, 1, 3, (8,), SACConfig(hidden_sizes=(8,)), 1000
+        )
+        return model, ms, sac, sac.init(jax.random.PRNGKey(1)), env_buf, model_buf
+
+    return make
 
 
 MODES = ["random_elite", "stratified_elite"]
 
 
-def _run(term_fn, k, batch=16, mode="random_elite"):
-    model, ms, sac, ss, env_buf, model_buf = _setup(batch)
+def _run(setup, term_fn, k, batch=16, mode="random_elite"):
+    model, ms, sac, ss, env_buf, model_buf = setup()
     fn = jax.jit(
         lambda eb, mb, k: branched_rollout(
             model, ms, sac, ss.policy_params, eb, mb, term_fn, jax.random.PRNGKey(2),
@@ -64,9 +55,9 @@ def _run(term_fn, k, batch=16, mode="random_elite"):
 
 
 @pytest.mark.parametrize("mode", MODES)
-def test_rollout_fills_batch_times_k_without_termination(mode):
+def test_rollout_fills_batch_times_k_without_termination(setup, mode):
     never = lambda o, a, n: jnp.zeros(n.shape[:-1], bool)
-    buf, m = _run(never, 3, mode=mode)
+    buf, m = _run(setup, never, 3, mode=mode)
     assert int(buf.size) == 16 * 3 and int(m.inserted) == 48 and int(m.length) == 3
     assert float(m.terminated) == 0.0
     # consecutive model steps chain: step i+1 starts where step i ended
@@ -74,28 +65,28 @@ def test_rollout_fills_batch_times_k_without_termination(mode):
     assert float(buf.data.terminal[:48].max()) == 0.0
 
 
-def test_rollout_stops_at_termination():
+def test_rollout_stops_at_termination(setup):
     always = lambda o, a, n: jnp.ones(n.shape[:-1], bool)
-    buf, m = _run(always, 5)
+    buf, m = _run(setup, always, 5)
     # the terminating transition itself is kept (with terminal=1), nothing after it
     assert int(buf.size) == 16 and float(m.terminated) == 1.0
     np.testing.assert_array_equal(np.asarray(buf.data.terminal[:16]), 1.0)
 
 
 @pytest.mark.parametrize("mode", MODES)
-def test_rollout_partial_termination_counts(mode):
+def test_rollout_partial_termination_counts(setup, mode):
     # terminate samples whose first next-obs coordinate is positive
     half = lambda o, a, n: n[..., 0] > 0
-    buf, m = _run(half, 4, mode=mode)
+    buf, m = _run(setup, half, 4, mode=mode)
     alive_steps = np.asarray(buf.data.terminal[: int(buf.size)])
     assert int(m.inserted) == int(buf.size) < 16 * 4
     # every terminated rollout contributes exactly one terminal row
     assert int(alive_steps.sum()) == round(float(m.terminated) * 16)
 
 
-def test_changing_k_does_not_recompile():
+def test_changing_k_does_not_recompile(setup):
     never = lambda o, a, n: jnp.zeros(n.shape[:-1], bool)
-    model, ms, sac, ss, env_buf, model_buf = _setup()
+    model, ms, sac, ss, env_buf, model_buf = setup()
     traces = []
 
     @jax.jit
@@ -111,13 +102,13 @@ def test_changing_k_does_not_recompile():
     assert len(traces) == 1 and int(model_buf.size) == 16 * 8
 
 
-def test_vmapped_rollout_writes_model_buffer_in_place():
+def test_vmapped_rollout_writes_model_buffer_in_place(setup):
     # Under the seed vmap, a loop predicate that differs per seed (e.g. "any rollout alive")
     # makes the while body a select between old and new carries: all of D_model copied at
     # every model step (2.4 GiB a step for Hopper at 4 seeds). The compiled program must not
     # copy D_model's leaves.
     half = lambda o, a, n: n[..., 0] > 0
-    model, ms, sac, ss, env_buf, model_buf = _setup()
+    model, ms, sac, ss, env_buf, model_buf = setup()
     two = lambda t: jax.tree.map(lambda x: jnp.stack([x, x]), t)
 
     def one(ms, pp, eb, mb, key, k):
