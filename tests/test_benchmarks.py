@@ -2150,3 +2150,92 @@ def test_committed_precision_fits_mostly_favour_the_longer_fit():
         longer, shorter = sorted((f32, bf16), key=lambda r: -r["epochs"])
         longer_wins += longer["test_mse"] < shorter["test_mse"]
     assert (len(PRECISION_FITS), longer_wins) == (5, 4)
+
+
+def test_exploration_spread_counts_std_extent_and_grid_cells_of_the_rows():
+    spread = _load("exploration_spread").spread
+    obs = np.array([[0.05, 0.05], [0.09, 0.01], [0.15, -0.05], [-0.3, 0.2]])
+    got = spread(obs, cell=0.1)
+    # cells (0, 0) twice, (1, -1), (-3, 2): three distinct
+    assert got["cells"] == 3
+    assert got["abs_max"] == pytest.approx(0.3)
+    want_std = np.mean([np.std([0.05, 0.09, 0.15, -0.3]), np.std([0.05, 0.01, -0.05, 0.2])])
+    assert got["std"] == pytest.approx(want_std)
+    # floor, not truncation, for negative values: (0, 0) twice, (0, -1), (-1, 0)
+    assert spread(obs, cell=1.0)["cells"] == 3
+
+
+def test_exploration_spread_reads_the_exploration_rows_from_a_run_checkpoint(tmp_path):
+    """A run directory as mbpo-train writes it: config.json and a checkpoint of the state.
+    By default the rows start where MAX's own policy takes over (exploration.random_steps)."""
+    from mbpo_jax import checkpoint
+    from mbpo_jax.config import override
+    from mbpo_jax.mbpo import MBPO
+    from scripts.train import write_run_config
+
+    module = _load("exploration_spread")
+    cfg = override(
+        preset("point_mass"),
+        [
+            "init_exploration_steps=100",
+            "init_exploration=max",
+            "exploration.random_steps=50",
+            "exploration.rollout_batch_size=256",
+        ],
+    ).validate()
+    state = MBPO(cfg).init(seeds=[3, 4])
+    obs = np.asarray(state.seeds.env_buffer.data.obs)
+    filled = np.random.default_rng(0).normal(size=obs.shape).astype(obs.dtype)
+    buf = state.seeds.env_buffer
+    buf = buf.replace(data=buf.data._replace(obs=filled))
+    state = state.replace(seeds=state.seeds.replace(env_buffer=buf))
+    write_run_config(str(tmp_path), cfg, [3, 4])
+    checkpoint.save(str(tmp_path / "checkpoints"), 2, state)
+
+    got = module.run_spread(str(tmp_path), None, 0.5)
+    assert (got["rows"], got["seeds"], got["checkpoint_epoch"]) == ([50, 100], [3, 4], 2)
+    assert got["init_exploration"] == "max"
+    for i in range(2):
+        assert got["per_seed"][i] == module.spread(filled[i, 50:100], 0.5)
+    assert got["mean"]["std"] == pytest.approx(
+        np.mean([module.spread(filled[i, 50:100], 0.5)["std"] for i in range(2)])
+    )
+    with pytest.raises(ValueError, match="--start 100 is not in"):
+        module.run_spread(str(tmp_path), 100, 0.5)
+
+
+def test_committed_cpu_max_comparison_of_session_bk_gives_the_quoted_figures():
+    """RESULTS.md's "MAX as MBPO's initial data" section quotes these two point-mass runs."""
+    runs = ROOT / "benchmarks" / "runs" / "cpu_session_bk"
+    spread = json.loads((runs / "exploration_spread.json").read_text())
+    assert spread["cell"] == 0.1
+    (rand, mx) = spread["runs"]
+    assert (rand["init_exploration"], mx["init_exploration"]) == ("random", "max")
+    assert rand["rows"] == mx["rows"] == [100, 300] and len(rand["seeds"]) == 8
+    assert [round(r["mean"]["std"], 3) for r in (rand, mx)] == [0.556, 0.661]
+    assert [round(r["mean"]["abs_max"], 3) for r in (rand, mx)] == [1.135, 1.640]
+    assert [r["mean"]["cells"] for r in (rand, mx)] == [20.25, 29.0]
+
+    def wins(key):
+        return sum(m[key] > r[key] for r, m in zip(rand["per_seed"], mx["per_seed"], strict=True))
+
+    assert (wins("std"), wins("abs_max"), wins("cells")) == (6, 8, 8)
+
+    def final(name):
+        rows = [json.loads(line) for line in (runs / f"{name}" / "metrics.jsonl").open()]
+        returns = np.asarray(rows[-1]["eval/return_mean"])
+        return (
+            rows[-1]["env_steps"],
+            round(float(returns.mean()), 2),
+            round(float(returns.std()), 2),
+        )
+
+    assert final("point_mass_init_random") == (1000, -3.3, 0.57)
+    assert final("point_mass_init_max") == (1000, -3.36, 0.66)
+    rows = [json.loads(line) for line in (runs / "point_mass_init_max" / "metrics.jsonl").open()]
+    utility = np.asarray([r["max/utility"] for r in rows[1:3]], dtype=float)
+    assert (round(utility.min(), 3), round(utility.max(), 3)) == (0.002, 0.013)
+    random_log = (runs / "point_mass_init_random.log").read_text()
+    max_log = (runs / "point_mass_init_max.log").read_text()
+    assert "evaluation in 81.4s" in random_log and "done in 96.9s" in random_log
+    assert "evaluation in 109.7s" in max_log and "done in 136.5s" in max_log
