@@ -38,12 +38,10 @@ def spread(obs: np.ndarray, cell: float) -> dict[str, float]:
 def run_spread(run_dir: str, start: int | None, cell: float) -> dict:
     """The per-seed spread of one run's exploration rows (see the module docstring)."""
     from mbpo_jax import checkpoint
-    from mbpo_jax.config import MBPOConfig
     from mbpo_jax.mbpo import MBPO
+    from scripts.train import read_run
 
-    saved = checkpoint.read_config(run_dir)
-    seeds = saved.pop("run", {}).get("seeds", [0])
-    config = MBPOConfig.from_dict(saved)
+    config, seeds = read_run(run_dir)
     template = jax.eval_shape(lambda: MBPO(config).init(seeds))
     step, state = checkpoint.restore(os.path.join(run_dir, "checkpoints"), template)
     first = config.exploration.random_steps if start is None else start

@@ -6,8 +6,10 @@ resumed run can check it continues the same experiment.
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -49,6 +51,17 @@ def latest_step(directory: str) -> int | None:
         return mngr.latest_step()
 
 
+def _pick_step(mngr: ocp.CheckpointManager, directory: str, step: int | None) -> int:
+    steps = sorted(mngr.all_steps())
+    if not steps:
+        raise CheckpointError(f"no complete checkpoint in {directory!r}")
+    if step is None:
+        return steps[-1]
+    if step not in steps:
+        raise CheckpointError(f"no checkpoint {step} in {directory!r}; it holds {steps}")
+    return step
+
+
 def restore(directory: str, target: Any, step: int | None = None) -> tuple[int, Any]:
     """Restores checkpoint `step` (default: the newest) with the structure of `target`.
 
@@ -67,9 +80,7 @@ def restore(directory: str, target: Any, step: int | None = None) -> tuple[int, 
     if not os.path.isdir(directory):
         raise CheckpointError(f"checkpoint directory {directory!r} does not exist")
     with _manager(directory) as mngr:
-        step = mngr.latest_step() if step is None else step
-        if step is None:
-            raise CheckpointError(f"no complete checkpoint in {directory!r}")
+        step = _pick_step(mngr, directory, step)
         leaves, treedef = jax.tree.flatten(target)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _payload(leaves))
         try:
@@ -86,6 +97,83 @@ def restore(directory: str, target: Any, step: int | None = None) -> tuple[int, 
         for i, x in enumerate(leaves)
     ]
     return int(step), jax.tree.unflatten(treedef, restored)
+
+
+def _reads_parts() -> bool:
+    # `partial_restore` came to orbax's PyTree reads after 0.11.0, the oldest this project
+    # allows; without it the whole state is read and the part taken from it
+    return "partial_restore" in inspect.signature(ocp.args.PyTreeRestore).parameters
+
+
+def restore_part(
+    directory: str, target: Any, part: Callable[[Any], Any], step: int | None = None
+) -> tuple[int, Any]:
+    """Restores only `part(state)` of checkpoint `step`, reading nothing else from disk.
+
+    An evaluation needs a run's policy parameters (kilobytes), not its replay buffers
+    (gigabytes at Hopper's capacities). The checkpoint is still checked against the whole of
+    `target`: every stored array must have the template's shape and dtype, as in `restore`,
+    so a checkpoint of another configuration is refused, not read into the wrong leaves.
+
+    Args:
+        directory: checkpoint directory.
+        target: the whole state's structure, e.g. its `jax.eval_shape`.
+        part: selects the subtree to read, e.g. `lambda s: s.seeds.sac.policy_params`.
+        step: which checkpoint; None for the newest.
+
+    Returns:
+        (step, the restored subtree, shaped as `part(target)`).
+
+    Raises:
+        CheckpointError: no checkpoint, or one that does not match `target`.
+    """
+    if not _reads_parts():
+        step, state = restore(directory, target, step)
+        return step, part(state)
+    if not os.path.isdir(directory):
+        raise CheckpointError(f"checkpoint directory {directory!r} does not exist")
+    leaves, treedef = jax.tree.flatten(target)
+    # the positions of the part's leaves in the whole state's flat list, which keys the payload
+    positions, part_def = jax.tree.flatten(part(jax.tree.unflatten(treedef, range(len(leaves)))))
+    wanted = {k: ocp.utils.to_shape_dtype_struct(x) for k, x in _payload(leaves).items()}
+    handler = ocp.PyTreeCheckpointHandler()
+    with ocp.CheckpointManager(os.path.abspath(directory), item_handlers=handler) as mngr:
+        step = _pick_step(mngr, directory, step)
+        where = f"checkpoint {step} in {directory!r}"
+        try:
+            meta = mngr.item_metadata(step)
+            stored = dict(getattr(meta, "tree", meta))
+        except Exception as e:
+            raise CheckpointError(f"{where} is corrupt: {type(e).__name__}: {e}") from e
+        if set(stored) != set(wanted):
+            raise CheckpointError(
+                f"{where} does not match this configuration: {len(stored)} arrays stored, "
+                f"{len(wanted)} expected"
+            )
+        for key, want in wanted.items():
+            got = (tuple(stored[key].shape), stored[key].dtype)
+            if got != (want.shape, want.dtype):
+                raise CheckpointError(
+                    f"{where} does not match this configuration: array {key} is "
+                    f"{got[1]}{list(got[0])}, expected {want.dtype}{list(want.shape)}"
+                )
+        keys = [f"{i:05d}" for i in positions if leaves[i].size > 0]
+        abstract = {k: wanted[k] for k in keys}
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        restore_args = {
+            k: ocp.ArrayRestoreArgs(dtype=a.dtype, shape=a.shape, sharding=device)
+            for k, a in abstract.items()
+        }
+        args = ocp.args.PyTreeRestore(abstract, restore_args=restore_args, partial_restore=True)
+        try:
+            got = mngr.restore(step, args=args) if keys else {}
+        except Exception as e:
+            raise CheckpointError(f"{where} is corrupt: {type(e).__name__}: {e}") from e
+    restored = [
+        got[f"{i:05d}"] if leaves[i].size > 0 else jnp.zeros(leaves[i].shape, leaves[i].dtype)
+        for i in positions
+    ]
+    return int(step), jax.tree.unflatten(part_def, restored)
 
 
 def write_config(directory: str, config_dict: dict[str, Any]) -> None:

@@ -83,3 +83,59 @@ def run_episodes(
     carry = (jnp.int32(0), state, alive, jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32))
     _, _, _, returns, lengths = jax.lax.while_loop(cond, body, carry)
     return Episodes(returns.reshape(batch), lengths.reshape(batch))
+
+
+class Trajectory(NamedTuple):
+    """One recorded episode, padded to the time limit T: steps at and after `length` repeat
+    the final state, with zero reward.
+
+    Attributes:
+        qpos: [T + 1, nq] generalised positions, the initial state first (MJX environments;
+            None for an environment without MuJoCo data, which has nothing to draw).
+        rewards: [T] float32.
+        length: int32 steps until the episode ended or the limit.
+    """
+
+    qpos: jax.Array | None
+    rewards: jax.Array
+    length: jax.Array
+
+
+def record_episode(
+    env: Env,
+    policy: Callable[[jax.Array, PRNGKey], jax.Array],
+    reset_key: PRNGKey,
+    act_key: PRNGKey,
+    episode_length: int,
+) -> Trajectory:
+    """One episode of `policy` from `env.reset(reset_key)`, with the positions for a replay.
+
+    The same episode as `run_episodes` with that reset key and act key runs (its return is
+    `rewards.sum()`), scanned to the static limit so the positions come out as one array.
+
+    Args:
+        env: unbatched environment.
+        policy: (obs [O], key) -> action [A].
+        reset_key: PRNG key of the initial state.
+        act_key: PRNG key of the policy, folded with the step index each step.
+        episode_length: static time limit T.
+    """
+    first = env.reset(reset_key)
+
+    def qpos(s):
+        return None if s.pipeline_state is None else s.pipeline_state.qpos
+
+    def step(carry, t):
+        s, alive = carry
+        nxt = env.step(s, policy(s.obs, jax.random.fold_in(act_key, t)))
+        # an ended episode keeps its final state (a terminated MJX state may step into NaNs)
+        s = jax.tree.map(lambda new, old: jnp.where(alive, new, old), nxt, s)
+        reward = jnp.where(alive, nxt.reward, 0.0)
+        return (s, alive & (nxt.done == 0)), (qpos(s), reward, alive)
+
+    (_, _), (positions, rewards, alive) = jax.lax.scan(
+        step, (first, jnp.bool_(True)), jnp.arange(episode_length)
+    )
+    if positions is not None:
+        positions = jnp.concatenate([qpos(first)[None], positions])
+    return Trajectory(positions, rewards, alive.sum().astype(jnp.int32))

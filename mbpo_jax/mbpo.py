@@ -559,9 +559,13 @@ class MBPO:
     def evaluate(self, state: TrainState, key: jax.Array) -> Episodes:
         """`eval_episodes` parallel deterministic test episodes per seed: [S, N] returns and
         lengths (`evaluation.run_episodes`)."""
-        params = state.seeds.sac.policy_params
-        program = self._executables.get(_signature("evaluate", params, key), self._evaluate_jit)
-        return program(params, key)
+        return self.evaluate_policy(state.seeds.sac.policy_params, key)
+
+    def evaluate_policy(self, policy_params: Any, key: jax.Array) -> Episodes:
+        """`evaluate` for the seeds' policy parameters alone ([S, ...] leaves), as
+        `checkpoint.restore_part` reads them from a run (`mbpo-eval`)."""
+        sig = _signature("evaluate", policy_params, key)
+        return self._executables.get(sig, self._evaluate_jit)(policy_params, key)
 
     @functools.cached_property
     def _evaluate_jit(self):

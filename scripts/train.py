@@ -76,18 +76,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _resolve_config(args):
-    from mbpo_jax import checkpoint
-    from mbpo_jax.config import PRESETS, MBPOConfig, override, preset
+    from mbpo_jax.config import PRESETS, override, preset
 
     if args.resume:
-        saved = checkpoint.read_config(args.resume)
-        run_info = saved.pop("run", {})
-        config = saved = MBPOConfig.from_dict(saved)
+        config, seeds = read_run(args.resume)
+        saved = config
         if args.env or args.preset or args.overrides:
             raise ValueError(
                 "--resume takes the saved configuration; only --total-steps may change"
             )
-        seeds = run_info.get("seeds", [0])
         out = args.resume
     else:
         if args.env and not args.preset:
@@ -118,7 +115,17 @@ def write_run_config(out: str, config: MBPOConfig, seeds: list[int]) -> None:
     checkpoint.write_config(out, {**config.to_dict(), "run": run_info})
 
 
-def _warn_cpu_large_batch(config, num_seeds: int) -> None:
+def read_run(run_dir: str) -> tuple[MBPOConfig, list[int]]:
+    """The configuration and seeds of the run in `run_dir`, from its config.json."""
+    from mbpo_jax import checkpoint
+    from mbpo_jax.config import MBPOConfig
+
+    saved = checkpoint.read_config(run_dir)
+    run_info = saved.pop("run", {})
+    return MBPOConfig.from_dict(saved), run_info.get("seeds", [0])
+
+
+def warn_cpu_large_batch(config: MBPOConfig, num_seeds: int, prog: str = "mbpo-train") -> None:
     # the jaxlib 0.10.x CPU hang (envs.CPU_LARGE_BATCH); the flag that avoids it slows small
     # batches, so it is the user's choice, said here
     import envs
@@ -131,7 +138,7 @@ def _warn_cpu_large_batch(config, num_seeds: int) -> None:
         and flag not in os.environ.get("XLA_FLAGS", "")
     ):
         print(
-            f"mbpo-train: warning: {batch} environments step together (seeds x eval episodes) "
+            f"{prog}: warning: {batch} environments step together (seeds x eval episodes) "
             f"on the CPU, where jaxlib 0.10.x can hang above {envs.CPU_LARGE_BATCH}; if it "
             f"stalls, rerun with XLA_FLAGS={flag}",
             file=sys.stderr,
@@ -146,7 +153,7 @@ def run(args) -> int:
     config, saved, seeds, out = _resolve_config(args)
     if out is None:
         raise ValueError("--out DIR is required (or --resume DIR)")
-    _warn_cpu_large_batch(config, len(seeds))
+    warn_cpu_large_batch(config, len(seeds))
     algo = MBPO(config)
     num_epochs = math.ceil(config.total_steps / config.steps_per_epoch)
     ckpt_dir = os.path.join(out, "checkpoints")

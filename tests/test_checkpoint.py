@@ -62,3 +62,53 @@ def test_missing_mismatched_and_corrupt(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
         checkpoint.restore(str(tmp_path / "a"), _state())
     gc.collect()
+
+
+@pytest.mark.parametrize("reads_parts", [True, False])
+def test_restore_part_reads_the_part_as_the_whole_restore_has_it(
+    tmp_path, monkeypatch, reads_parts
+):
+    if not reads_parts:
+        monkeypatch.setattr(checkpoint, "_reads_parts", lambda: False)
+    checkpoint.save(str(tmp_path), 3, _state(0))
+    checkpoint.save(str(tmp_path), 5, _state(1))
+    template = jax.eval_shape(_state, 9)
+    step, got = checkpoint.restore_part(str(tmp_path), template, lambda s: s["nested"])
+    assert step == 5
+    want = _state(1)["nested"]
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a zero-size leaf is made, not read; an older step by number
+    step, got = checkpoint.restore_part(
+        str(tmp_path), template, lambda s: (s["empty"], s["step"]), step=3
+    )
+    assert step == 3 and got[0].shape == (2, 0, 5) and int(got[1]) == 7
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_restore_part_refuses_a_checkpoint_of_another_structure(tmp_path):
+    def part(s):
+        return s["step"]
+
+    with pytest.raises(checkpoint.CheckpointError, match="does not exist"):
+        checkpoint.restore_part(str(tmp_path / "nope"), _state(), part)
+    checkpoint.save(str(tmp_path / "a"), 1, _state())
+    # the part read is the same; another leaf of the whole is not: refused all the same
+    bigger = {**_state(), "w": jnp.zeros((5, 4))}
+    with pytest.raises(checkpoint.CheckpointError, match=r"array \d+ is float32\[3, 4\], expected"):
+        checkpoint.restore_part(str(tmp_path / "a"), bigger, part)
+    more = {**_state(), "extra": jnp.zeros(3)}
+    with pytest.raises(checkpoint.CheckpointError, match="4 arrays stored, 5 expected"):
+        checkpoint.restore_part(str(tmp_path / "a"), more, part)
+    with pytest.raises(checkpoint.CheckpointError, match=r"no checkpoint 4 in .* holds \[1\]"):
+        checkpoint.restore_part(str(tmp_path / "a"), _state(), part, step=4)
+    with pytest.raises(checkpoint.CheckpointError, match=r"no checkpoint 4 in .* holds \[1\]"):
+        checkpoint.restore(str(tmp_path / "a"), _state(), step=4)
+    for f in (tmp_path / "a" / "1").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
+        checkpoint.restore_part(str(tmp_path / "a"), _state(), part)
+    gc.collect()

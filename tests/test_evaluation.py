@@ -1,11 +1,13 @@
 """Test episodes against a plain Python loop over a tiny environment that ends at a known step."""
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env, State
 
-from mbpo_jax.evaluation import run_episodes
+from mbpo_jax.evaluation import record_episode, run_episodes
 
 
 class Countdown(Env):
@@ -83,3 +85,50 @@ def test_typed_keys_and_a_flat_batch_give_the_same_episodes():
     assert a.returns.shape == (4,)
     np.testing.assert_array_equal(a.returns, b.returns)
     np.testing.assert_array_equal(a.lengths, b.lengths)
+
+
+class _Pos(NamedTuple):
+    qpos: jax.Array
+
+
+class PositionedCountdown(Countdown):
+    """Countdown with MuJoCo-like data: qpos [1] is the step count."""
+
+    def reset(self, rng: jax.Array) -> State:
+        s = super().reset(rng)
+        return s.replace(pipeline_state=_Pos(s.obs[:1]))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        s = super().step(state, action)
+        return s.replace(pipeline_state=_Pos(s.obs[:1]))
+
+
+def test_record_episode_is_run_episodes_episode_with_its_positions():
+    reset_keys = jax.random.split(jax.random.PRNGKey(3), 6)
+    act_key = jax.random.PRNGKey(4)
+    offsets = jnp.zeros(1)
+    limit = 9
+    want = run_episodes(Countdown(), _policy_flat(offsets), reset_keys, act_key, limit)
+    record = jax.jit(record_episode, static_argnums=(0, 1, 4))
+    for i in range(6):
+        for env in (Countdown(), PositionedCountdown()):
+            got = record(env, _policy_flat(offsets), reset_keys[i], act_key, limit)
+            assert got.rewards.shape == (limit,) and int(got.length) == int(want.lengths[i])
+            np.testing.assert_allclose(float(got.rewards.sum()), float(want.returns[i]), 1e-6)
+            n = int(got.length)
+            assert np.all(np.asarray(got.rewards)[n:] == 0)  # no NaN from past the end
+            if env.__class__ is Countdown:
+                assert got.qpos is None
+                continue
+            # the initial state, then each step's, then the final one repeated
+            qpos = np.asarray(got.qpos)[:, 0]
+            assert qpos.shape == (limit + 1,)
+            np.testing.assert_array_equal(qpos[: n + 1], np.arange(n + 1))
+            np.testing.assert_array_equal(qpos[n:], n)
+
+
+def _policy_flat(offsets):
+    def policy(obs, k):  # obs [..., 2], any batch shape
+        return offsets[0] + 0.1 * obs[..., :1] + jax.random.uniform(k)
+
+    return policy

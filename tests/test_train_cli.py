@@ -98,16 +98,16 @@ def test_warns_of_the_cpu_large_batch_hang_only_above_2048(capsys, monkeypatch):
     import dataclasses
 
     from mbpo_jax.config import preset
-    from scripts.train import _warn_cpu_large_batch
+    from scripts.train import warn_cpu_large_batch
 
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     cfg = dataclasses.replace(preset("hopper"), eval_episodes=100)
-    _warn_cpu_large_batch(cfg, 20)  # 2,000 environments: no warning
+    warn_cpu_large_batch(cfg, 20)  # 2,000 environments: no warning
     assert capsys.readouterr().err == ""
-    _warn_cpu_large_batch(cfg, 21)  # 2,100
+    warn_cpu_large_batch(cfg, 21)  # 2,100
     assert "2100 environments" in capsys.readouterr().err
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
-    _warn_cpu_large_batch(cfg, 21)
+    warn_cpu_large_batch(cfg, 21)
     assert capsys.readouterr().err == ""
 
 

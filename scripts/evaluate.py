@@ -1,0 +1,182 @@
+"""`mbpo-eval`: test episodes of a trained run's policies, read from its checkpoint.
+
+    mbpo-eval runs/hopper                         # 100 episodes per seed, the newest checkpoint
+    mbpo-eval runs/hopper --step 50 --episodes 20 --out runs/hopper/eval_50.json
+    mbpo-eval runs/hopper --html runs/hopper/seed0.html   # and one episode to watch
+
+Paper 001 reports each point of its curves as 100 test episodes of the deterministic policy;
+`mbpo-train` evaluates `eval_episodes` of them as it goes. This reads only the policy
+parameters of every seed from a checkpoint (`checkpoint.restore_part`: not the replay buffers)
+and runs the same evaluation program, with its own key (`--eval-seed`), so the episodes are
+new ones. `--html` records the first of those episodes for one seed and writes it as Brax's
+HTML viewer (`envs.render`); its return is printed beside the evaluation's for that episode,
+which it equals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mbpo-eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("run", help="run directory written by mbpo-train")
+    p.add_argument("--episodes", type=int, default=100, help="test episodes per seed (100)")
+    p.add_argument("--step", type=int, help="checkpoint (epoch) to read (default: newest)")
+    p.add_argument("--eval-seed", type=int, default=0, help="key of the episodes (0)")
+    p.add_argument("--out", help="write the per-episode results as JSON here")
+    p.add_argument("--html", help="write one episode of --html-seed as an HTML replay here")
+    p.add_argument("--html-seed", type=int, help="which of the run's seeds (default: first)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing --out/--html")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from mbpo_jax.checkpoint import CheckpointError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, TypeError, CheckpointError) as e:
+        print(f"mbpo-eval: error: {e}", file=sys.stderr)
+        return 2
+
+
+def summarize(returns: np.ndarray, lengths: np.ndarray, seeds: list[int]) -> dict:
+    """Per seed and across seeds, from [S, N] returns and lengths. The across-seed figure is
+    the mean and standard deviation of the seeds' mean returns, as the papers plot it."""
+    per_seed = [
+        {
+            "seed": seed,
+            "return_mean": float(np.mean(returns[i])),
+            "return_std": float(np.std(returns[i])),
+            "length_mean": float(np.mean(lengths[i])),
+            "returns": [float(r) for r in returns[i]],
+            "lengths": [int(n) for n in lengths[i]],
+        }
+        for i, seed in enumerate(seeds)
+    ]
+    means = np.array([s["return_mean"] for s in per_seed])
+    return {
+        "return_mean": float(means.mean()),
+        "return_std": float(means.std()),
+        "per_seed": per_seed,
+    }
+
+
+def _check_writable(path: str | None, overwrite: bool, flag: str) -> None:
+    if path is None:
+        return
+    if os.path.exists(path) and not overwrite:
+        raise ValueError(f"{flag} {path} exists; pass --overwrite to replace it")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise ValueError(f"{flag} {path}: directory {parent} does not exist")
+
+
+def run(args: argparse.Namespace) -> int:
+    import envs
+    from envs import render
+    from mbpo_jax import checkpoint
+    from mbpo_jax.evaluation import record_episode
+    from mbpo_jax.mbpo import MBPO
+    from scripts.train import read_run, warn_cpu_large_batch
+
+    config, seeds = read_run(args.run)
+    if args.episodes <= 0:
+        raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    config = dataclasses.replace(config, eval_episodes=args.episodes).validate()
+    _check_writable(args.out, args.overwrite, "--out")
+    _check_writable(args.html, args.overwrite, "--html")
+    algo = MBPO(config)
+    html_index = None
+    if args.html:
+        if not isinstance(algo.env, envs.MjxEnv):
+            raise ValueError(f"--html: {config.env} has no MuJoCo model to draw")
+        html_seed = seeds[0] if args.html_seed is None else args.html_seed
+        if html_seed not in seeds:
+            raise ValueError(f"--html-seed {html_seed} is not one of the run's seeds {seeds}")
+        html_index = seeds.index(html_seed)
+    elif args.html_seed is not None:
+        raise ValueError("--html-seed needs --html")
+    warn_cpu_large_batch(config, len(seeds), prog="mbpo-eval")
+
+    template = jax.eval_shape(lambda: algo.init(seeds))
+    ckpt_dir = os.path.join(args.run, "checkpoints")
+    step, params = checkpoint.restore_part(
+        ckpt_dir, template, lambda s: s.seeds.sac.policy_params, args.step
+    )
+    env_steps = step * config.steps_per_epoch
+    print(
+        f"mbpo-eval: {args.run}: {config.env}, checkpoint {step} ({env_steps} env steps), "
+        f"{len(seeds)} seed(s) x {args.episodes} episodes on {jax.devices()[0]}",
+        flush=True,
+    )
+    key = jax.random.PRNGKey(args.eval_seed)
+    t0 = time.perf_counter()
+    episodes = jax.device_get(algo.evaluate_policy(params, key))
+    seconds = time.perf_counter() - t0
+    returns, lengths = np.asarray(episodes.returns), np.asarray(episodes.lengths)
+    result = {
+        "run": args.run,
+        "env": config.env,
+        "checkpoint_epoch": step,
+        "env_steps": env_steps,
+        "episodes": args.episodes,
+        "eval_seed": args.eval_seed,
+        "seconds": seconds,
+        **summarize(returns, lengths, seeds),
+    }
+    for s in result["per_seed"]:
+        print(
+            f"  seed {s['seed']:>3}  return {s['return_mean']:9.1f} +- {s['return_std']:7.1f}"
+            f"  length {s['length_mean']:6.1f}"
+        )
+    print(
+        f"mbpo-eval: return {result['return_mean']:.1f} +- {result['return_std']:.1f} across "
+        f"{len(seeds)} seed(s) ({seconds:.1f}s with the compile)"
+    )
+
+    if html_index is not None:
+        one = jax.tree.map(lambda x: x[html_index], params)
+        # the evaluation's first episode of this seed: its reset key and the shared act key
+        reset_key = jax.random.split(key, len(seeds) * args.episodes)[html_index * args.episodes]
+
+        def policy(obs, k):
+            return algo.sac.act(one, obs, k, True)
+
+        record = jax.jit(
+            lambda: record_episode(algo.env, policy, reset_key, key, config.episode_length)
+        )
+        trajectory = jax.device_get(record())
+        n = int(trajectory.length)
+        page = render.episode_html(algo.env.mj_model, trajectory.qpos[: n + 1], algo.env.dt)
+        with open(args.html, "w") as f:
+            f.write(page)
+        recorded = float(np.sum(trajectory.rewards))
+        result["html"] = {
+            "path": args.html,
+            "seed": seeds[html_index],
+            "return": recorded,
+            "length": n,
+        }
+        print(
+            f"mbpo-eval: seed {seeds[html_index]}'s first episode ({n} steps, return "
+            f"{recorded:.1f}; the evaluation's {returns[html_index, 0]:.1f}) in {args.html}"
+        )
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
