@@ -2239,3 +2239,55 @@ def test_committed_cpu_max_comparison_of_session_bk_gives_the_quoted_figures():
     max_log = (runs / "point_mass_init_max.log").read_text()
     assert "evaluation in 81.4s" in random_log and "done in 96.9s" in random_log
     assert "evaluation in 109.7s" in max_log and "done in 136.5s" in max_log
+
+
+def test_checkpoint_read_reads_the_same_policies_whole_and_in_part(tmp_path, capsys):
+    out = tmp_path / "read.json"
+    module = _load("checkpoint_read")
+    assert module.main(["--preset", "point_mass", "--seeds", "2", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [r["mode"] for r in rows] == ["whole", "part"]
+    whole, part = rows
+    assert whole["policy_sum"] == part["policy_sum"] and whole["policy_sum"] != 0
+    assert whole["policy_mib"] == part["policy_mib"] < whole["state_mib"]
+    assert all(r["seeds"] == 2 and r["checkpoint_epoch"] == 0 for r in rows)
+    assert all(r["seconds"] > 0 and r["peak_rss_increase_mib"] >= 0 for r in rows)
+    assert " part: state" in capsys.readouterr().out
+
+
+def test_committed_cpu_checkpoint_read_of_session_bl_gives_the_quoted_figures():
+    """RESULTS.md's "Reading a run's policies" section quotes this CPU run."""
+    rows = json.loads(
+        (
+            ROOT / "benchmarks" / "runs" / "cpu_session_bl" / "checkpoint_read_hopper.json"
+        ).read_text()
+    )
+    whole, part = rows
+    assert (whole["mode"], part["mode"], whole["seeds"]) == ("whole", "part", 2)
+    assert round(whole["state_mib"], 1) == 1288.2 and round(part["policy_mib"], 3) == 0.537
+    assert [round(r["seconds"], 2) for r in rows] == [4.09, 0.07]
+    assert [round(r["peak_rss_increase_mib"]) for r in rows] == [2351, 6]
+    assert whole["policy_sum"] == part["policy_sum"]
+
+
+def test_committed_cpu_quickstart_eval_of_session_bl_gives_the_quoted_figures():
+    """RESULTS.md quotes `mbpo-eval` on the README's quick start run (session BL)."""
+    runs = ROOT / "benchmarks" / "runs" / "cpu_session_bl"
+    got = json.loads((runs / "quickstart_eval.json").read_text())
+    assert (got["env"], got["episodes"], got["checkpoint_epoch"], got["env_steps"]) == (
+        "hopper",
+        100,
+        8,
+        2000,
+    )
+    (seed,) = got["per_seed"]
+    assert seed["lengths"] == [1000] * 100
+    assert round(got["return_mean"], 1) == 1043.5 and round(seed["return_std"], 1) == 0.4
+    assert (round(got["html"]["return"], 1), got["html"]["length"]) == (1043.7, 1000)
+    assert round(seed["returns"][0], 1) == 1043.7
+    log = (runs / "quickstart_eval.log").read_text()
+    assert "(48.8s with the compile)" in log and "real\t1m7.916s" in log
+    assert (
+        json.loads((runs / "quickstart_config.json").read_text())["run"]["versions"]["mujoco"]
+        == "4.2.0"
+    )
