@@ -2291,3 +2291,30 @@ def test_committed_cpu_quickstart_eval_of_session_bl_gives_the_quoted_figures():
         json.loads((runs / "quickstart_config.json").read_text())["run"]["versions"]["mujoco"]
         == "4.2.0"
     )
+
+
+def test_committed_cpu_quickstart_model_errors_of_session_bl_give_the_quoted_figures():
+    """RESULTS.md's "The model's open-loop error on the quick start run" table."""
+    runs = ROOT / "benchmarks" / "runs" / "cpu_session_bl"
+
+    def table(name):
+        m = json.loads((runs / f"{name}.json").read_text())["model_error"]
+        pick = [0, 1, 2, 4, 9]
+        return (
+            m["segments_per_seed"],
+            m["rows"],
+            [round(m["model_mean"][h], 3) for h in pick],
+            [round(m["no_change_mean"][h], 3) for h in pick],
+        )
+
+    assert table("quickstart_model_error") == (
+        1000,
+        None,
+        [0.031, 0.083, 0.142, 0.265, 0.586],
+        [0.08, 0.168, 0.274, 0.508, 1.066],
+    )
+    seen, rows, model, still = table("quickstart_model_error_last250")
+    assert (seen, rows) == (232, 250)
+    assert model == [0.031, 0.088, 0.156, 0.304, 0.738]
+    assert still == [0.071, 0.095, 0.121, 0.157, 0.192]
+    assert round(model[-1] / still[-1], 1) == 3.8

@@ -13,7 +13,7 @@ from mbpo_jax import checkpoint
 from mbpo_jax.config import override, preset
 from mbpo_jax.mbpo import MBPO
 from scripts.evaluate import main, summarize
-from scripts.train import write_run_config
+from scripts.train import read_run, write_run_config
 
 SEEDS = [2, 7]
 
@@ -127,3 +127,57 @@ def test_html_replays_the_evaluations_first_episode_of_the_seed(tmp_path, capsys
     frames = _embedded(page.read_text())["states"]["x"]
     assert len(frames) == html["length"] + 1  # the initial pose, then one per step
     assert "seed 7's first episode" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """Two epochs of the point mass, so D_env holds ten 20-step episodes and the model is fit."""
+    from scripts.train import main as train
+
+    out = str(tmp_path_factory.mktemp("trained"))
+    argv = ["--preset", "point_mass", "--no-progress", "--set", "eval_episodes=4"]
+    assert train([*argv, "--total-steps", "200", "--out", out]) == 0
+    return out
+
+
+def test_model_error_on_every_segment_of_d_env_against_a_hand_count(trained_run, tmp_path):
+    out = tmp_path / "model.json"
+    argv = [trained_run, "--episodes", "2", "--model-horizon", "3", "--out", str(out)]
+    assert main(argv) == 0
+    got = json.loads(out.read_text())["model_error"]
+    # ten episodes of 20 steps hold 18 segments of 3 steps each; fewer than 1000, all are used
+    assert (got["horizon"], got["mode"], got["segments_per_seed"]) == (3, "mean", 180)
+    # the no-change floor by hand, from the whole restored state's D_env
+    cfg, seeds = read_run(trained_run)
+    template = jax.eval_shape(lambda: MBPO(cfg).init(seeds))
+    _, state = checkpoint.restore(os.path.join(trained_run, "checkpoints"), template)
+    obs = np.asarray(state.seeds.env_buffer.data.obs[0, :200]).reshape(10, 20, -1)
+    nxt = np.asarray(state.seeds.env_buffer.data.next_obs[0, :200]).reshape(10, 20, -1)
+    var = np.var(obs.reshape(200, -1), axis=0)
+    want = [
+        np.mean(
+            [np.mean((nxt[e, t + h] - obs[e, t]) ** 2 / var) for e in range(10) for t in range(18)]
+        )
+        for h in range(3)
+    ]
+    np.testing.assert_allclose(got["no_change_mean"], want, rtol=1e-5)
+    (seed,) = got["per_seed"]
+    assert seed["no_change"] == got["no_change_mean"] and len(seed["reward_abs"]) == 3
+    # a fit model of the point mass beats holding still, and its error grows with h
+    assert np.all(np.asarray(seed["model"]) < np.asarray(seed["no_change"]))
+    assert seed["model"][0] < seed["model"][1] < seed["model"][2]
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--model-horizon", "21"], "holds no 21 consecutive steps"),
+        (["--model-horizon", "3", "--model-rows", "2"], "in its newest 2 rows"),
+        (["--model-horizon", "3", "--model-mode", "member"], "--model-mode 'member' unknown"),
+        (["--model-horizon", "-1"], "--model-horizon must be >= 0"),
+    ],
+)
+def test_model_error_bad_input_is_one_clear_line(trained_run, capsys, extra, message):
+    assert main([trained_run, "--episodes", "2", *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mbpo-eval: error: ") and message in err, err
