@@ -50,14 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mbpo_jax.checkpoint import CheckpointError
+    from scripts import run_cli
 
-    args = build_parser().parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, TypeError, CheckpointError) as e:
-        print(f"mbpo-eval: error: {e}", file=sys.stderr)
-        return 2
+    return run_cli("mbpo-eval", build_parser(), run, argv)
 
 
 def summarize(returns: np.ndarray, lengths: np.ndarray, seeds: list[int]) -> dict:

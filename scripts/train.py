@@ -64,15 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mbpo_jax.checkpoint import CheckpointError
+    from scripts import run_cli
 
-    args = build_parser().parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, TypeError, CheckpointError) as e:
-        # configuration errors: one clear line, not a traceback from inside JAX
-        print(f"mbpo-train: error: {e}", file=sys.stderr)
-        return 2
+    return run_cli("mbpo-train", build_parser(), run, argv)
 
 
 def _resolve_config(args):
