@@ -1,5 +1,6 @@
-"""`python -m scripts.plan`: MBRL with model-predictive control (random shooting, PETS, PDDM,
-POPLIN); writes config.json and metrics.jsonl (one record per epoch, MBPO's keys).
+"""`mbpo-plan` (or `python -m scripts.plan`): MBRL with model-predictive control (random
+shooting, PETS, PDDM, POPLIN); writes config.json and metrics.jsonl (one record per epoch,
+MBPO's keys).
 
     python -m scripts.plan --algo pets --env ohob_cube --out runs/pets_cube --seeds 0 1 2
     python -m scripts.plan --algo random_shooting --env point_mass --epochs 3 --episode-length 20 \
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import ast
 import os
+import sys
 import time
 
 import jax
@@ -27,8 +29,10 @@ def _value(text: str):
         return text
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mbpo-plan", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
     p.add_argument("--algo", default="pets", choices=planners.names())
     p.add_argument("--env", default="ohob_cube")
     p.add_argument("--env-option", action="append", default=[], metavar="NAME=VALUE")
@@ -51,14 +55,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--hidden", type=int, nargs="+", default=[200, 200, 200, 200])
     p.add_argument("--model-epochs", type=int, default=200, help="cap on epochs per model fit")
     p.add_argument("--true-dynamics", action="store_true", help="plan on exact dynamics (toys)")
-    return p.parse_args(argv)
+    return p
 
 
 def _pairs(items: list[str]) -> tuple[tuple[str, object], ...]:
     out = []
     for item in items:
         if "=" not in item:
-            raise SystemExit(f"expected NAME=VALUE, got {item!r}")
+            raise ValueError(f"expected NAME=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         out.append((k.strip(), _value(v)))
     return tuple(out)
@@ -91,19 +95,29 @@ def build_config(args: argparse.Namespace):
     ).validate()
 
 
-def main(argv=None) -> None:
+def main(argv: list[str] | None = None) -> int:
+    from scripts import run_cli
+
+    return run_cli("mbpo-plan", build_parser(), run, argv)
+
+
+def run(args: argparse.Namespace) -> int:
     import json
 
     from mbpo_jax.planners.agent import MBRLAgent
 
-    args = parse_args(argv)
+    if os.path.exists(os.path.join(args.out, "metrics.jsonl")):
+        raise ValueError(f"{args.out} already holds a run; choose another --out")
     config = build_config(args)
     agent = MBRLAgent(config)
-    os.makedirs(args.out, exist_ok=True)
-    record = config.to_dict()
-    record["planner_config"] = {
+    # the environment and the planner are built (and their options checked) before any file
+    planner_config = {
         k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(agent.planner.config).items()
     }
+    agent.env  # noqa: B018
+    os.makedirs(args.out, exist_ok=True)
+    record = config.to_dict()
+    record["planner_config"] = planner_config
     record["run"] = {"seeds": args.seeds, "algo": args.algo, "device": str(jax.devices()[0])}
     with open(os.path.join(args.out, "config.json"), "w") as f:
         json.dump(record, f, indent=2, sort_keys=True, default=str)
@@ -136,7 +150,8 @@ def main(argv=None) -> None:
                 f"{rec['time/env_steps_per_s']:8.1f} steps/s  {epoch_s:.2f}s/epoch",
                 flush=True,
             )
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
