@@ -61,6 +61,42 @@ class JsonlWriter:
         self.close()
 
 
+class TensorBoardWriter:
+    """The same records as TensorBoard scalars (tensorboardX, which Brax already needs), to
+    watch a run while it trains: `tensorboard --logdir RUN/tensorboard`.
+
+    Each numeric field becomes a scalar at step `record["env_steps"]`. A per-seed field (one
+    value per seed) becomes `FIELD/seed_N` for each seed N and `FIELD/mean` over the finite
+    ones; wider arrays (per member) and non-finite values are left out.
+    """
+
+    def __init__(self, logdir: str, seeds: list[int]):
+        from tensorboardX import SummaryWriter
+
+        self.seeds = list(seeds)
+        self._w = SummaryWriter(logdir=logdir, flush_secs=10)
+
+    def write(self, record: dict[str, Any]) -> None:
+        step = int(record["env_steps"])
+        for key, value in record.items():
+            if key in ("epoch", "env_steps") or isinstance(value, (str, bool)) or value is None:
+                continue
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.ndim == 0:
+                if math.isfinite(arr):
+                    self._w.add_scalar(key, float(arr), step)
+            elif arr.shape == (len(self.seeds),):
+                for seed, v in zip(self.seeds, arr, strict=True):
+                    if math.isfinite(v):
+                        self._w.add_scalar(f"{key}/seed_{seed}", float(v), step)
+                if np.isfinite(arr).any():
+                    self._w.add_scalar(f"{key}/mean", float(np.nanmean(arr)), step)
+        self._w.flush()
+
+    def close(self) -> None:
+        self._w.close()
+
+
 def read_jsonl(path: str) -> list[dict[str, Any]]:
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]

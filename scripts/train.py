@@ -60,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--eval-seed", type=int, default=12345)
     p.add_argument("--no-progress", action="store_true", help="plain log lines, no bar")
+    p.add_argument("--tensorboard", action="store_true", help="also log scalars to OUT/tensorboard")
     return p
 
 
@@ -141,7 +142,7 @@ def warn_cpu_large_batch(config: MBPOConfig, num_seeds: int, prog: str = "mbpo-t
 
 def run(args) -> int:
     from mbpo_jax import checkpoint, replay
-    from mbpo_jax.logger import JsonlWriter, peak_memory_gib
+    from mbpo_jax.logger import JsonlWriter, TensorBoardWriter, peak_memory_gib
     from mbpo_jax.mbpo import MBPO, commit
 
     config, saved, seeds, out = _resolve_config(args)
@@ -197,6 +198,7 @@ def run(args) -> int:
     )
 
     writer = JsonlWriter(os.path.join(out, "metrics.jsonl"), append=bool(args.resume))
+    board = TensorBoardWriter(os.path.join(out, "tensorboard"), seeds) if args.tensorboard else None
     progress = _Progress(num_epochs, start_epoch, disable=args.no_progress)
     split = None
     try:
@@ -232,6 +234,8 @@ def run(args) -> int:
             if peak is not None:
                 record["memory/peak_gib"] = peak
             writer.write(record)
+            if board is not None:
+                board.write(record)
             progress.update(record, config.steps_per_epoch * len(seeds) / epoch_s)
             done = epoch + 1 == num_epochs
             if done or (args.checkpoint_every and (epoch + 1) % args.checkpoint_every == 0):
@@ -239,6 +243,8 @@ def run(args) -> int:
     finally:
         progress.close()
         writer.close()
+        if board is not None:
+            board.close()
     total = time.perf_counter() - t0
     print(f"mbpo-train: done in {total:.1f}s; outputs in {out}")
     return 0

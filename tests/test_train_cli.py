@@ -21,7 +21,8 @@ QUICK = ["--preset", "point_mass", "--no-progress", "--set", "eval_episodes=4"]
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("run"))
-    assert main([*QUICK, "--total-steps", "200", "--out", out, "--checkpoint-every", "1"]) == 0
+    argv = [*QUICK, "--total-steps", "200", "--out", out, "--checkpoint-every", "1"]
+    assert main([*argv, "--tensorboard"]) == 0
     return out
 
 
@@ -41,6 +42,15 @@ def test_outputs(run_dir):
     # the point mass never terminates: every test episode runs to the time limit
     assert last["eval/length_mean"] == [cfg["episode_length"]]
     assert "time/compile" not in lines[1]  # compiled once, before the first epoch
+    # --tensorboard: the same figures as scalars, by env steps
+    from tests.test_logger import read_scalars
+
+    board = read_scalars(os.path.join(run_dir, "tensorboard"))
+    want = [(r["env_steps"], pytest.approx(r["eval/return_mean"][0], rel=1e-6)) for r in lines]
+    assert board["eval/return_mean/seed_0"] == want
+    # epoch 1 only explores: its SAC losses are NaN in the JSONL and absent from TensorBoard
+    assert lines[0]["sac/critic_loss"] == [None]
+    assert [step for step, _ in board["sac/critic_loss/mean"]] == [200]
 
 
 def test_resume_extends_and_refuses_overwrite(run_dir, capsys):
