@@ -2318,3 +2318,23 @@ def test_committed_cpu_quickstart_model_errors_of_session_bl_give_the_quoted_fig
     assert model == [0.031, 0.088, 0.156, 0.304, 0.738]
     assert still == [0.071, 0.095, 0.121, 0.157, 0.192]
     assert round(model[-1] / still[-1], 1) == 3.8
+
+
+def test_still_to_run_evaluation_reads_the_background_runs_directory():
+    """Step 1's follow-up evaluates the run that `gpu_run.sh train_bg` leaves on the machine:
+    its arguments parse as `mbpo-eval`'s, and the directory is the one train_bg writes."""
+    import re
+    import shlex
+
+    from scripts import evaluate
+
+    (span,) = [s for s in _still_to_run_spans() if "scripts.evaluate" in s]
+    words = shlex.split(span)
+    assert words[:4] == ["SKIP_WHEELS=1", "KEEP_RES=1", "bash", "benchmarks/gpu_run.sh"], span
+    inner = words[4].replace("\\$", "$")
+    (cap,) = [int(t) for t in re.findall(r"timeout (\d+) python3 -m scripts.evaluate", inner)]
+    assert cap < 600
+    args = evaluate.build_parser().parse_args(shlex.split(inner.split("scripts.evaluate", 1)[1]))
+    assert (args.episodes, args.model_horizon, args.out) == (100, 10, "$RES/eval_125k.json")
+    script = GPU_RUN.read_text()
+    assert "RUN=${RUN_DIR:-/tmp$TAG}/hopper_run" in script and args.run == "/tmp/hopper_run"
