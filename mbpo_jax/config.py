@@ -277,15 +277,20 @@ def _coerce(value: str, current: Any) -> Any:
     if isinstance(current, float):
         return float(value)
     if isinstance(current, tuple) or current is None:
-        parsed = json.loads(value) if value.strip()[:1] in "[({" else value
-        if isinstance(parsed, list):
-            return tuple(tuple(x) if isinstance(x, list) else x for x in parsed)
+        if value.strip() in ("None", "none", "null"):
+            return None  # e.g. `ensemble.weight_decays=None`: MBPO's decays for the depth
+        if value.strip()[:1] in "[({":
+            parsed = json.loads(value)
+            if isinstance(parsed, list):
+                return tuple(tuple(x) if isinstance(x, list) else x for x in parsed)
+            return parsed
         if current is None:
             try:
                 return json.loads(value)
             except json.JSONDecodeError:
                 return value
-        return parsed
+        # a bare word where a list belongs was once kept as a string ("None" has 4 letters)
+        raise ValueError(f"expected a list such as [1, 2] or None, got {value!r}")
     return value
 
 

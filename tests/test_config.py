@@ -75,6 +75,12 @@ def test_override_types_and_nested():
     assert cfg.ensemble.hidden_sizes == (64, 64) and cfg.sac.learning_rate == 1e-3
     assert cfg.rollout_schedule == (1, 2, 1, 3) and cfg.total_steps == 10_000
     hash(cfg)  # still usable as a static jit argument
+    # None for an optional list; the shallower net then gets MBPO's decays for its depth
+    cfg = override(
+        preset("hopper"), ["ensemble.hidden_sizes=[64,64]", "ensemble.weight_decays=None"]
+    )
+    assert cfg.ensemble.weight_decays is None and cfg.validate()
+    assert len(cfg.ensemble.layer_weight_decays) == 3
 
 
 @pytest.mark.parametrize(
@@ -85,6 +91,9 @@ def test_override_types_and_nested():
         ("num_sac_updates=ten", "num_sac_updates"),
         ("noequals", "expected FIELD=VALUE"),
         ("a.b.c=1", "fields are NAME"),
+        # a bare word is no list (it was once kept as the string, "None" a list of 4 letters)
+        ("ensemble.hidden_sizes=wide", r"hidden_sizes: expected a list such as \[1, 2\]"),
+        ("rollout_schedule=(1,2)", "rollout_schedule"),
     ],
 )
 def test_bad_overrides(item, message):
