@@ -2338,3 +2338,69 @@ def test_still_to_run_evaluation_reads_the_background_runs_directory():
     assert (args.episodes, args.model_horizon, args.out) == (100, 10, "$RES/eval_125k.json")
     script = GPU_RUN.read_text()
     assert "RUN=${RUN_DIR:-/tmp$TAG}/hopper_run" in script and args.run == "/tmp/hopper_run"
+
+
+def test_cube_mbpo_vs_sac_tests_both_learners_at_the_same_env_steps(tmp_path):
+    out = tmp_path / "cube.json"
+    module = _load("cube_mbpo_vs_sac")
+    argv = ["--seeds", "0", "1", "--steps", "1500", "--eval-episodes", "3", "--sac-updates", "1"]
+    assert module.main([*argv, "--set", "rollout_batch_size=500", "--out", str(out)]) == 0
+    got = json.loads(out.read_text())
+    rows = got["rows"]
+    # the first 1,000 steps explore at random; each learner is tested once, after 1,500
+    assert [(r["algo"], r["env_steps"]) for r in rows] == [("mbpo", 1500), ("sac_1", 1500)]
+    for r in rows:
+        assert len(r["return_mean"]) == 2 and all(0 <= c <= 1 for c in r["capture_rate"])
+        for c, n in zip(r["capture_rate"], r["steps_to_capture"], strict=True):
+            assert (c == 0) == (n is None)  # no capture, no time to it
+            assert n is None or 1 <= n < 500
+    assert got["settings"]["set"] == ["rollout_batch_size=500"]
+    cfg = module.mbpo_config(1500, 3, ["rollout_batch_size=500"])
+    assert cfg.env == "ohob_cube" and cfg.rollout_batch_size == 500 and cfg.num_sac_updates == 10
+
+
+def test_committed_cpu_cube_comparison_of_session_bl_gives_the_quoted_figures():
+    """RESULTS.md's "MBPO against SAC on the OHOB cube, CPU" table, from the run's rows."""
+    got = json.loads(
+        (ROOT / "benchmarks" / "runs" / "cpu_session_bl" / "cube_mbpo_vs_sac.json").read_text()
+    )
+    assert got["settings"]["seeds"] == [0, 1, 2, 3] and got["settings"]["eval_episodes"] == 20
+    rows = {(r["algo"], r["env_steps"]): r for r in got["rows"]}
+
+    def cell(algo, steps):
+        r = rows[(algo, steps)]
+        return round(float(np.mean(r["capture_rate"])), 2), round(
+            float(np.mean(r["return_mean"])), 1
+        )
+
+    table = {
+        3000: [(0.78, -51.4), (0.34, -272.8), (0.59, -162.0)],
+        3500: [(0.89, -5.0), (0.23, -312.4), (0.7, -38.1)],
+        5000: [(0.84, -5.9), (0.64, -116.8), (0.96, 60.9)],
+        10000: [(0.45, -150.4), (0.81, -29.2), (1.0, 92.5)],
+        14500: [(0.99, 59.5), (0.97, 60.0), (1.0, 96.2)],
+    }
+    algos = ("mbpo", "sac_1", "sac_10")
+    for steps, want in table.items():
+        assert [cell(a, steps) for a in algos] == want, steps
+    last = [[r for r in got["rows"] if r["algo"] == a][-5:] for a in algos]
+    assert [[r["env_steps"] for r in rr] for rr in last] == [list(range(13000, 15001, 500))] * 3
+    summary = [
+        (
+            round(float(np.mean([np.mean(r["capture_rate"]) for r in rr])), 2),
+            round(float(np.mean([np.mean(r["return_mean"]) for r in rr])), 1),
+        )
+        for rr in last
+    ]
+    assert summary == [(0.86, 12.9), (0.93, 44.9), (1.0, 96.1)]
+    first = [
+        min(
+            s
+            for (a2, s), r in rows.items()
+            if a2 == a and round(np.mean(r["capture_rate"]), 3) >= 0.95
+        )
+        for a in algos
+    ]
+    assert first == [7000, 7500, 4000]
+    assert [round(rows[(a, 15000)]["seconds"], 1) for a in algos] == [524.9, 143.2, 424.6]
+    assert rows[("mbpo", 10000)]["capture_rate"] == [0.7, 0.2, 0.7, 0.2]
