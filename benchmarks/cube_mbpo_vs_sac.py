@@ -12,7 +12,8 @@ time limit (the cube terminates on capture only). SAC runs at one update per tra
 
 MBPO runs the `ohob_cube` preset shrunk for a 2-core CPU (`CPU_SETTINGS`, each overridable by
 `--set`); it is not the paper's model size, and the figures are a small-scale check of the
-claim, not a reproduction of the figure.
+claim, not a reproduction of the figure. `--full` runs the preset as it is (7 members of
+4x200, 100k rollouts, 20 SAC updates per step, SAC at 1 and 20): the card's comparison.
 """
 
 from __future__ import annotations
@@ -43,10 +44,11 @@ CPU_SETTINGS = (
 )
 
 
-def mbpo_config(steps: int, eval_episodes: int, overrides: list[str]):
+def mbpo_config(steps: int, eval_episodes: int, overrides: list[str], full: bool = False):
+    """The cube preset at CPU scale, or as it is with `full` (the card's comparison)."""
     from mbpo_jax.config import override, preset
 
-    cfg = override(preset("ohob_cube"), [*CPU_SETTINGS, *overrides])
+    cfg = override(preset("ohob_cube"), [*(() if full else CPU_SETTINGS), *overrides])
     return dataclasses.replace(cfg, total_steps=steps, eval_episodes=eval_episodes).validate()
 
 
@@ -70,7 +72,8 @@ def run(args: argparse.Namespace) -> list[dict]:
     from mbpo_jax.agents import SACAgent, SACAgentConfig
     from mbpo_jax.mbpo import MBPO
 
-    cfg = mbpo_config(args.steps, args.eval_episodes, args.set)
+    cfg = mbpo_config(args.steps, args.eval_episodes, args.set, args.full)
+    sizes = () if args.full else CPU_SETTINGS
     algo = MBPO(cfg)
     limit = cfg.episode_length
     epochs = cfg.total_steps // cfg.steps_per_epoch
@@ -87,12 +90,12 @@ def run(args: argparse.Namespace) -> list[dict]:
         )
         if args.out:
             with open(args.out, "w") as f:
-                json.dump({"settings": vars(args), "cpu_settings": CPU_SETTINGS, "rows": rows}, f)
+                json.dump({"settings": vars(args), "cpu_settings": sizes, "rows": rows}, f)
 
     eval_key = jax.random.PRNGKey(args.eval_seed)
     t0 = time.perf_counter()
-    state = algo.init(args.seeds)
-    for epoch in range(epochs):
+    state = algo.init(args.seeds) if not args.no_mbpo else None
+    for epoch in range(0 if args.no_mbpo else epochs):
         state, _ = algo.train_epoch(state)
         steps = (epoch + 1) * cfg.steps_per_epoch
         if steps > cfg.init_exploration_steps:
@@ -151,7 +154,7 @@ def plot(rows: list[dict], path: str) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=10_000, help="environment steps per seed")
@@ -159,19 +162,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-seed", type=int, default=0)
     p.add_argument("--sac-updates", type=int, nargs="+", default=None, help="(1 and MBPO's)")
     p.add_argument("--set", action="append", default=[], help="MBPO override, FIELD=VALUE")
+    p.add_argument("--full", action="store_true", help="the ohob_cube preset's own sizes")
+    p.add_argument("--no-mbpo", action="store_true", help="only the SAC runs (a second call)")
     p.add_argument("--out", help="write the rows as JSON here (after each evaluation)")
     p.add_argument("--plot", help="draw the curves of --out's rows (or this run's) here")
     p.add_argument("--plot-only", action="store_true", help="only redraw --plot from --out")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.plot_only:
         with open(args.out) as f:
             plot(json.load(f)["rows"], args.plot)
         return 0
     if args.sac_updates is None:
-        args.sac_updates = [
-            1,
-            mbpo_config(args.steps, args.eval_episodes, args.set).num_sac_updates,
-        ]
+        cfg = mbpo_config(args.steps, args.eval_episodes, args.set, args.full)
+        args.sac_updates = [1, cfg.num_sac_updates]
     rows = run(args)
     if args.plot:
         plot(rows, args.plot)

@@ -2355,6 +2355,13 @@ def test_cube_mbpo_vs_sac_tests_both_learners_at_the_same_env_steps(tmp_path):
             assert (c == 0) == (n is None)  # no capture, no time to it
             assert n is None or 1 <= n < 500
     assert got["settings"]["set"] == ["rollout_batch_size=500"]
+    # --no-mbpo (the card's second call): the same SAC run, test for test
+    again = tmp_path / "sac.json"
+    assert module.main([*argv, "--no-mbpo", "--out", str(again)]) == 0
+    (sac,) = json.loads(again.read_text())["rows"]
+    assert {k: v for k, v in sac.items() if k != "seconds"} == {
+        k: v for k, v in rows[1].items() if k != "seconds"
+    }
     cfg = module.mbpo_config(1500, 3, ["rollout_batch_size=500"])
     assert cfg.env == "ohob_cube" and cfg.rollout_batch_size == 500 and cfg.num_sac_updates == 10
 
@@ -2404,3 +2411,27 @@ def test_committed_cpu_cube_comparison_of_session_bl_gives_the_quoted_figures():
     assert first == [7000, 7500, 4000]
     assert [round(rows[(a, 15000)]["seconds"], 1) for a in algos] == [524.9, 143.2, 424.6]
     assert rows[("mbpo", 10000)]["capture_rate"] == [0.7, 0.2, 0.7, 0.2]
+
+
+def test_still_to_run_cube_comparison_parses_and_runs_the_presets_sizes():
+    """Step 4's two calls: valid arguments of `cube_mbpo_vs_sac.py`, the preset as it is,
+    the same seeds and steps in both, each under a call's 600 s."""
+    import re
+    import shlex
+
+    module = _load("cube_mbpo_vs_sac")
+    spans = [s for s in _still_to_run_spans() if "cube_mbpo_vs_sac.py" in s]
+    assert len(spans) == 2, spans
+    parsed = []
+    for span in spans:
+        inner = shlex.split(span)[4].replace("\\$", "$")
+        (cap,) = [int(t) for t in re.findall(r"timeout (\d+) python3", inner)]
+        assert cap < 600
+        parsed.append(shlex.split(inner.split("benchmarks/cube_mbpo_vs_sac.py", 1)[1]))
+    first, second = (module.build_parser().parse_args(words) for words in parsed)
+    assert first.full and second.full and second.no_mbpo and not first.no_mbpo
+    assert first.seeds == second.seeds == [0, 1, 2, 3] and first.steps == second.steps == 20000
+    assert (first.sac_updates, second.sac_updates) == ([20], [1])
+    cfg = module.mbpo_config(first.steps, first.eval_episodes, first.set, first.full)
+    assert cfg.num_sac_updates == 20
+    assert cfg.ensemble.hidden_sizes == (200, 200, 200, 200) and cfg.rollout_batch_size == 100_000
