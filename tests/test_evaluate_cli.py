@@ -181,3 +181,18 @@ def test_model_error_bad_input_is_one_clear_line(trained_run, capsys, extra, mes
     assert main([trained_run, "--episodes", "2", *extra]) == 2
     err = capsys.readouterr().err
     assert err.startswith("mbpo-eval: error: ") and message in err, err
+
+
+def test_model_error_follows_each_environment_of_a_vectorised_run(tmp_path):
+    """With 2 environments a step's transitions interleave in D_env: every 20-step episode of
+    either still gives its 18 segments of 3 steps (a wrong stride would join none)."""
+    from scripts.train import main as train
+
+    out = str(tmp_path / "two_envs")
+    argv = ["--preset", "point_mass", "--no-progress", "--set", "eval_episodes=2"]
+    assert train([*argv, "--set", "num_envs=2", "--total-steps", "200", "--out", out]) == 0
+    result = tmp_path / "eval.json"
+    assert main([out, "--episodes", "2", "--model-horizon", "3", "--out", str(result)]) == 0
+    got = json.loads(result.read_text())["model_error"]
+    assert got["segments_per_seed"] == 10 * 18
+    assert np.all(np.asarray(got["model_mean"]) < np.asarray(got["no_change_mean"]))
