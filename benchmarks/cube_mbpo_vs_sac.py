@@ -164,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], help="MBPO override, FIELD=VALUE")
     p.add_argument("--full", action="store_true", help="the ohob_cube preset's own sizes")
     p.add_argument("--no-mbpo", action="store_true", help="only the SAC runs (a second call)")
+    p.add_argument("--no-sac", action="store_true", help="only the MBPO run")
     p.add_argument("--out", help="write the rows as JSON here (after each evaluation)")
     p.add_argument("--plot", help="draw the curves of --out's rows (or this run's) here")
     p.add_argument("--plot-only", action="store_true", help="only redraw --plot from --out")
@@ -176,7 +177,9 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.out) as f:
             plot(json.load(f)["rows"], args.plot)
         return 0
-    if args.sac_updates is None:
+    if args.no_sac:
+        args.sac_updates = []
+    elif args.sac_updates is None:
         cfg = mbpo_config(args.steps, args.eval_episodes, args.set, args.full)
         args.sac_updates = [1, cfg.num_sac_updates]
     rows = run(args)

@@ -210,6 +210,8 @@ class MBPO:
             batch_size=self.config.rollout_batch_size,
             length=k,
             mode=ROLLOUT_ELITES[self.config.rollout_elites],
+            # the exact reward where the ensemble learns none (`ensemble.learn_reward=false`)
+            reward_fn=None if self.config.ensemble.learn_reward else self.env.reward_fn,
         )
         metrics = {f"rollout/{n}": _scalar(v) for n, v in roll._asdict().items()}
         return s.replace(model_buffer=model_buffer), metrics

@@ -20,6 +20,7 @@ from mbpo_jax.sac import SAC
 from mbpo_jax.types import Transition
 
 TerminationFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+RewardFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
 
 class RolloutMetrics(NamedTuple):
@@ -63,6 +64,7 @@ def branched_rollout(
     batch_size: int,
     length: jax.Array,
     mode: str = "random_elite",
+    reward_fn: RewardFn | None = None,
 ) -> tuple[ReplayBuffer, RolloutMetrics]:
     """Runs `batch_size` k-step rollouts from D_env states and writes them into D_model.
 
@@ -79,10 +81,15 @@ def branched_rollout(
         length: int32 scalar k.
         mode: static ensemble step mode: "random_elite" (an independent elite per sample, as
             in MBPO's code) or "stratified_elite" (equal random shares, one pass per sample).
+        reward_fn: the environment's obs-space reward function (obs, action, next_obs) [N],
+            which rewards the imagined steps in place of a learnt reward; required by an
+            ensemble that does not learn one (`EnsembleConfig.learn_reward=False`).
 
     Returns:
         The updated D_model and RolloutMetrics.
     """
+    if reward_fn is None and not model.config.learn_reward:
+        raise ValueError("the ensemble learns no reward (learn_reward=False): pass reward_fn")
     key_start, key_loop = jax.random.split(key)
     obs = replay.sample(env_buffer, key_start, batch_size).obs
     alive = jnp.ones((batch_size,), bool)
@@ -98,6 +105,8 @@ def branched_rollout(
         key, key_act, key_model = jax.random.split(key, 3)
         action = sac.act(policy_params, obs, key_act, False)
         next_obs, reward = model.step(model_state, obs, action, key_model, mode=mode)
+        if reward_fn is not None:
+            reward = reward_fn(obs, action, next_obs)
         done = termination_fn(obs, action, next_obs)
         batch = Transition(obs, action, reward, next_obs, done.astype(jnp.float32))
         buf = replay.insert(buf, batch, alive)

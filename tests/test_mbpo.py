@@ -436,3 +436,20 @@ def test_max_exploration_gathers_the_models_data_and_leaves_the_policy_alone(run
     np.testing.assert_allclose(used.env_buffer.data.action[:, 0], want[:, 0], rtol=1e-6, atol=1e-6)
     unused, _ = phase(algo.init(seeds=[0, 1]).seeds, jnp.bool_(False))
     assert not np.allclose(unused.env_buffer.data.action[:, 0], want[:, 0])
+
+
+def test_without_a_learnt_reward_the_imagined_steps_get_the_environments_reward():
+    """`ensemble.learn_reward=false`: the ensemble predicts the next state only, and D_model's
+    rewards are the environment's obs-space reward of each imagined step."""
+    cfg = override(preset("point_mass"), ["ensemble.learn_reward=false"]).validate()
+    algo = MBPO(cfg)
+    state = algo.init(seeds=[0])
+    for _ in range(2):  # explore, then fit and roll out
+        state, m = algo.train_epoch(state)
+    buf = state.seeds.model_buffer
+    n = int(buf.size[0])
+    assert n > 0 and algo.model.target_size == algo.env.observation_size
+    d = jax.tree.map(lambda x: np.asarray(x[0, :n]), buf.data)
+    want = np.asarray(algo.env.reward_fn(d.obs, d.action, d.next_obs))
+    np.testing.assert_allclose(d.reward, want, rtol=1e-6)
+    assert np.all(np.isfinite(jax.device_get(m["sac/critic_loss"])))

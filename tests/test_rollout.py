@@ -124,3 +124,29 @@ def test_vmapped_rollout_writes_model_buffer_in_place(setup):
     # and it still runs: each seed's rollouts land in its own D_model
     out = fn(*args, keys, jnp.int32(4))
     assert out.size.shape == (2,) and int(out.size.min()) >= 16
+
+
+def test_an_ensemble_without_a_reward_is_rewarded_by_the_environments_reward_fn(setup):
+    import dataclasses
+
+    from mbpo_jax.dynamics import DynamicsEnsemble
+
+    model, _, sac, ss, env_buf, model_buf = setup()
+    no_reward = DynamicsEnsemble(dataclasses.replace(model.config, learn_reward=False), 2, 1)
+    state = no_reward.init(jax.random.PRNGKey(1))
+    never = lambda o, a, n: jnp.zeros(n.shape[:-1], bool)
+    reward_fn = lambda o, a, n: n[..., 0] - 2.0 * a[..., 0] + 0.5 * o[..., 1]
+
+    def roll(reward_fn):
+        return branched_rollout(
+            no_reward, state, sac, ss.policy_params, env_buf, model_buf, never,
+            jax.random.PRNGKey(2), batch_size=16, length=jnp.int32(2), reward_fn=reward_fn,
+        )  # fmt: skip
+
+    buf, m = jax.jit(lambda: roll(reward_fn))()
+    d = jax.tree.map(lambda x: np.asarray(x[:32]), buf.data)
+    assert int(buf.size) == 32 and not np.allclose(d.reward, 0.0)
+    np.testing.assert_allclose(d.reward, reward_fn(d.obs, d.action, d.next_obs), rtol=1e-6)
+    assert float(m.mean_reward) == pytest.approx(float(d.reward.mean()), rel=1e-5)
+    with pytest.raises(ValueError, match=r"learns no reward .* pass reward_fn"):
+        roll(None)
