@@ -168,6 +168,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the rows as JSON here (after each evaluation)")
     p.add_argument("--plot", help="draw the curves of --out's rows (or this run's) here")
     p.add_argument("--plot-only", action="store_true", help="only redraw --plot from --out")
+    p.add_argument(
+        "--with",
+        dest="extra",
+        action="append",
+        default=[],
+        metavar="FILE=LABEL",
+        help="with --plot-only: also draw FILE's MBPO rows, labelled LABEL",
+    )
     return p
 
 
@@ -175,7 +183,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.plot_only:
         with open(args.out) as f:
-            plot(json.load(f)["rows"], args.plot)
+            rows = json.load(f)["rows"]
+        for item in args.extra:
+            path, label = item.split("=", 1)
+            with open(path) as f:
+                rows += [{**r, "algo": label} for r in json.load(f)["rows"] if r["algo"] == "mbpo"]
+        plot(rows, args.plot)
         return 0
     if args.no_sac:
         args.sac_updates = []

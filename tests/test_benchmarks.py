@@ -2435,3 +2435,45 @@ def test_still_to_run_cube_comparison_parses_and_runs_the_presets_sizes():
     cfg = module.mbpo_config(first.steps, first.eval_episodes, first.set, first.full)
     assert cfg.num_sac_updates == 20
     assert cfg.ensemble.hidden_sizes == (200, 200, 200, 200) and cfg.rollout_batch_size == 100_000
+
+
+def test_committed_cpu_cube_env_reward_run_of_session_bl_gives_the_quoted_figures():
+    """RESULTS.md's table of MBPO with the cube's own reward (`ensemble.learn_reward=false`),
+    in captured test episodes of the 80 at each test, beside the learnt-reward run's."""
+    runs = ROOT / "benchmarks" / "runs" / "cpu_session_bl"
+    got = json.loads((runs / "cube_mbpo_env_reward.json").read_text())
+    assert got["settings"]["set"] == ["ensemble.learn_reward=false"]
+    assert got["settings"]["no_sac"] and got["settings"]["seeds"] == [0, 1, 2, 3]
+    env = got["rows"]
+    assert {r["algo"] for r in env} == {"mbpo"} and len(env) == 28
+    other = json.loads((runs / "cube_mbpo_vs_sac.json").read_text())["rows"]
+    learnt = [r for r in other if r["algo"] == "mbpo"]
+    sac10 = [r for r in other if r["algo"] == "sac_10"]
+
+    def captured(r):  # 20 episodes per seed
+        return round(sum(c * 20 for c in r["capture_rate"]))
+
+    def ret(rows):
+        return round(float(np.mean([np.mean(r["return_mean"]) for r in rows])), 1)
+
+    def at(rows, steps):
+        (r,) = [r for r in rows if r["env_steps"] == steps]
+        return captured(r), ret([r])
+
+    table = {
+        2000: [(59, -50.5), (13, -323.5), (37, -169.8)],
+        3000: [(78, 31.8), (62, -51.4), (47, -162.0)],
+        5000: [(80, 69.6), (67, -5.9), (77, 60.9)],
+        10000: [(80, 93.1), (36, -150.4), (80, 92.5)],
+    }
+    for steps, want in table.items():
+        assert [at(rows, steps) for rows in (env, learnt, sac10)] == want, steps
+    last = [(sum(captured(r) for r in rows[-5:]), ret(rows[-5:])) for rows in (env, learnt, sac10)]
+    assert last == [(400, 95.3), (344, 12.9), (400, 96.1)]
+    first = [
+        min(r["env_steps"] for r in rows if captured(r) >= 76) for rows in (env, learnt, sac10)
+    ]
+    assert first == [3000, 7000, 4000]
+    assert [at(env, 3500)[0], at(env, 7000)[0]] == [53, 57]
+    assert all(captured(r) == 80 for r in env if r["env_steps"] >= 7500)
+    assert round(env[-1]["seconds"], 1) == 549.9
