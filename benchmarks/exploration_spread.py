@@ -42,13 +42,16 @@ def run_spread(run_dir: str, start: int | None, cell: float) -> dict:
     from scripts.train import read_run
 
     config, seeds = read_run(run_dir)
-    template = jax.eval_shape(lambda: MBPO(config).init(seeds))
-    step, state = checkpoint.restore(os.path.join(run_dir, "checkpoints"), template)
     first = config.exploration.random_steps if start is None else start
     stop = config.init_exploration_steps
     if not 0 <= first < stop:
         raise ValueError(f"--start {first} is not in [0, init_exploration_steps={stop})")
-    obs = np.asarray(state.seeds.env_buffer.data.obs)  # [S, capacity, D]
+    template = jax.eval_shape(lambda: MBPO(config).init(seeds))
+    # D_env's observations alone, not the whole state (D_model is most of it)
+    step, obs = checkpoint.restore_part(
+        os.path.join(run_dir, "checkpoints"), template, lambda s: s.seeds.env_buffer.data.obs
+    )
+    obs = np.asarray(obs)  # [S, capacity, D]
     per_seed = [spread(obs[i, first:stop], cell) for i in range(len(seeds))]
     summary = {k: float(np.mean([p[k] for p in per_seed])) for k in per_seed[0]}
     return {
