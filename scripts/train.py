@@ -26,23 +26,41 @@ if TYPE_CHECKING:
 
 
 def parse_seeds(text: str) -> list[int]:
-    """'4' -> [0, 1, 2, 3]; '3,7' -> [3, 7]."""
+    """'4' -> [0, 1, 2, 3]; '3,7' -> [3, 7]; '5,' -> [5] (seed 5 alone)."""
     try:
         if "," in text:
-            return [int(s) for s in text.split(",") if s.strip()]
-        n = int(text)
+            seeds = [int(s) for s in text.split(",") if s.strip()]
+        else:
+            n = int(text)
+            if n <= 0:
+                hint = " (for seed 0 alone write --seeds 1 or --seeds 0,)" if n == 0 else ""
+                raise argparse.ArgumentTypeError(
+                    f"--seeds: {text!r} asks for {n} seeds; need at least one{hint}"
+                )
+            seeds = list(range(n))
     except ValueError:
         raise argparse.ArgumentTypeError(f"--seeds: expected N or a,b,c, got {text!r}") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"--seeds: need at least one seed, got {n}")
-    return list(range(n))
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"--seeds: no seed in {text!r}")
+    if min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"--seeds: seeds are non-negative, got {min(seeds)}")
+    if len(set(seeds)) != len(seeds):
+        # two copies of one seed are the same run twice, vmapped
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise argparse.ArgumentTypeError(f"--seeds: seed(s) {twice} given more than once")
+    return seeds
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mbpo-train", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", help="environment (default: the preset's)")
     p.add_argument("--preset", help="configuration preset (default: the env's name)")
-    p.add_argument("--seeds", type=parse_seeds, default=[0], help="N or a,b,c (default 1)")
+    p.add_argument(
+        "--seeds",
+        type=parse_seeds,
+        default=[0],
+        help="N (seeds 0..N-1) or a,b,c; one seed s alone as 's,' (default 1)",
+    )
     p.add_argument("--total-steps", type=int, help="environment steps per seed")
     p.add_argument(
         "--set",

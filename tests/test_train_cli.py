@@ -7,7 +7,7 @@ import os
 import pytest
 
 from mbpo_jax.logger import read_jsonl
-from scripts.train import main
+from scripts.train import main, parse_seeds
 
 
 def _text(*parts):
@@ -79,6 +79,30 @@ def test_bad_input_is_one_clear_line(argv, message, tmp_path, capsys):
     assert main([*argv, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "text, seeds", [("4", [0, 1, 2, 3]), ("1", [0]), ("5,", [5]), ("3, 7", [3, 7]), ("0,", [0])]
+)
+def test_seeds_are_a_count_or_a_list(text, seeds):
+    assert parse_seeds(text) == seeds
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("0", "for seed 0 alone write --seeds 1 or --seeds 0,"),
+        ("3,3,5", "seed(s) [3] given more than once"),
+        ("-1,2", "seeds are non-negative, got -1"),
+        (",", "no seed in ','"),
+        ("two", "expected N or a,b,c, got 'two'"),
+    ],
+)
+def test_bad_seeds_are_one_usage_error(text, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([f"--seeds={text}", "--out", str(tmp_path / "x")])
+    assert exit_.value.code == 2 and not (tmp_path / "x").exists()
+    assert message in capsys.readouterr().err
 
 
 def test_missing_and_corrupt_checkpoints(tmp_path, capsys):
