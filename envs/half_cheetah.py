@@ -6,7 +6,8 @@ Never terminates. Reset: `qpos0 + U(-0.1, 0.1)` on qpos, `0.1 N(0, 1)` on qvel.
 
 - `HalfCheetah` (`halfcheetah`): reward `(x_after - x_before) / dt - 0.1 |a|^2` (Gymnasium's).
 - `HalfCheetahFlip` (`halfcheetah_flip`): the "roll"/flip task of the paper (after MAX's flipping
-  task), reward = root angular velocity in the *backflip* direction - 0.1 |a|^2.
+  task), reward = the root's rotation in the *backflip* direction over the step / dt -
+  0.1 |a|^2, so an episode's return is its net rotation (not an end-of-step velocity sample).
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from envs.base import MjxEnv, gymnasium_asset
 
 # obs layout: qpos[1:] occupies 0..7, qvel 8..16
 _NQ_OBS = 8
+_OBS_ROOTY = 1  # qpos[2], the rooty hinge angle (MuJoCo does not wrap a hinge's angle)
 _OBS_XVEL = _NQ_OBS + 0  # qvel[0], root x velocity
-_OBS_ANGVEL = _NQ_OBS + 2  # qvel[2], rooty angular velocity
 
 
 class HalfCheetah(MjxEnv):
@@ -82,7 +83,7 @@ class HalfCheetah(MjxEnv):
         # Gymnasium's forward velocity is the finite difference over the env step
         x_velocity = (data.qpos[0] - data0.qpos[0]) / self.dt
         ctrl = self.ctrl_cost_weight * jnp.sum(jnp.square(action), axis=-1)
-        task = self._task_reward(data, x_velocity)
+        task = self._task_reward(data0, data, x_velocity)
         reward = task - ctrl
         return state.replace(
             pipeline_state=data,
@@ -93,7 +94,8 @@ class HalfCheetah(MjxEnv):
         )
 
     # --- task-specific pieces (overridden by the flip task) ---------------------------------
-    def _task_reward(self, data: mjx.Data, x_velocity: jax.Array) -> jax.Array:
+    def _task_reward(self, data0: mjx.Data, data: mjx.Data, x_velocity: jax.Array) -> jax.Array:
+        del data0, data
         return self.forward_reward_weight * x_velocity
 
     def _metrics(
@@ -159,12 +161,18 @@ def backflip_sign(mj_model: mujoco.MjModel) -> float:
 
 
 class HalfCheetahFlip(HalfCheetah):
-    """HalfCheetah backflip ("roll"/flip task): reward = backflip angular velocity - 0.1 |a|^2.
+    """HalfCheetah backflip ("roll"/flip task): reward = backflip rotation rate - 0.1 |a|^2.
 
-    The angular term is `sign * qvel[2]`, the rooty angular velocity at the end of the step,
-    with `sign = backflip_sign(model)` = -1 for Gymnasium's model (rooty axis +y, and a positive
-    rooty rotation pitches the nose down). The same dynamics, observation, reset and
-    (non-)termination as `HalfCheetah`.
+    The rotation term is `sign * (rooty_after - rooty_before) / dt`, the mean rooty angular
+    velocity over the step's 5 substeps, with `sign = backflip_sign(model)` = -1 for
+    Gymnasium's model (rooty axis +y, and a positive rooty rotation pitches the nose down): as
+    Gymnasium's forward reward is the x displacement over dt, this is the angle turned over
+    dt, so a return's rotation term sums to the episode's net rotation / dt. The end-of-step
+    velocity `qvel[2]`, sampled once per step, is not: a policy that rocks in time with the
+    control rate scores with it and turns nowhere (a 40k-step CPU run of MBPO scored 36-43
+    that way with a net rotation of -0.16 to 0.12 rad; benchmarks/RESULTS.md, "The backflip
+    HalfCheetah at CPU scale"). The same dynamics, observation, reset and (non-)termination as
+    `HalfCheetah`.
 
     Args:
         physics: "faithful" or "fast" (see `envs.base`).
@@ -191,8 +199,9 @@ class HalfCheetahFlip(HalfCheetah):
         self.flip_reward_weight = float(flip_reward_weight)
         self.flip_sign = backflip_sign(self._mj_model)
 
-    def _task_reward(self, data: mjx.Data, x_velocity: jax.Array) -> jax.Array:
-        return self.flip_reward_weight * self.flip_sign * data.qvel[2]
+    def _task_reward(self, data0: mjx.Data, data: mjx.Data, x_velocity: jax.Array) -> jax.Array:
+        del x_velocity
+        return self.flip_reward_weight * self.flip_sign * (data.qpos[2] - data0.qpos[2]) / self.dt
 
     def _metrics(
         self, data: mjx.Data, x_velocity: jax.Array, task: jax.Array, ctrl: jax.Array
@@ -201,22 +210,23 @@ class HalfCheetahFlip(HalfCheetah):
             "x_position": data.qpos[0],
             "x_velocity": x_velocity,
             "angular_velocity": self.flip_sign * data.qvel[2],
+            "backflip_angle": self.flip_sign * data.qpos[2],
             "reward_flip": task,
             "reward_ctrl": ctrl,
         }
 
     def reward_fn(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
-        """The backflip reward from observations; *exact* (the root angular velocity at the
-        end of the step is `next_obs[10] = qvel[2]`).
+        """The backflip reward from observations; *exact* (the rooty angle before and after
+        the step is `obs[1]` and `next_obs[1]` = `qpos[2]`).
 
         Args:
-            obs: [..., 17] (unused).
+            obs: [..., 17].
             action: [..., 6].
             next_obs: [..., 17].
 
         Returns:
             reward [...], float32.
         """
-        del obs
         ctrl = self.ctrl_cost_weight * jnp.sum(jnp.square(action), axis=-1)
-        return self.flip_reward_weight * self.flip_sign * next_obs[..., _OBS_ANGVEL] - ctrl
+        turned = next_obs[..., _OBS_ROOTY] - obs[..., _OBS_ROOTY]
+        return self.flip_reward_weight * self.flip_sign * turned / self.dt - ctrl

@@ -49,6 +49,10 @@ def rollout(flip):
                 "reward": nxt.reward,
                 "done": nxt.done,
                 "x_velocity": nxt.metrics["x_velocity"],
+                "rooty_before": state.pipeline_state.qpos[:, 2],
+                "rooty_after": nxt.pipeline_state.qpos[:, 2],
+                "rooty_velocity_after": nxt.pipeline_state.qvel[:, 2],
+                "backflip_angle": nxt.metrics["backflip_angle"],
             }
             return nxt, out
 
@@ -95,7 +99,7 @@ def test_reset_distribution(run_env):
 def test_reward_fns_on_real_transitions(rollout, run_env, flip):
     _, traj = rollout
     obs, action, next_obs = traj["obs"], traj["action"], traj["next_obs"]
-    # flip reward: exact (end-of-step angular velocity is observed)
+    # flip reward: exact (the rooty angle before and after the step is observed)
     np.testing.assert_allclose(flip.reward_fn(obs, action, next_obs), traj["reward"], atol=1e-5)
     assert not np.asarray(flip.termination_fn(obs, action, next_obs)).any()
     assert not np.asarray(run_env.termination_fn(obs, action, next_obs)).any()
@@ -113,6 +117,29 @@ def test_reward_fns_on_real_transitions(rollout, run_env, flip):
     )
     assert err.mean() < 0.3
     assert err.mean() < end_only.mean()
+
+
+def test_flip_reward_is_the_rotation_over_the_step(rollout, flip):
+    """The flip term is -(rooty_after - rooty_before) / dt, so a return sums to the net
+    backflip rotation / dt; the end-of-step velocity, sampled once a step, is not that."""
+    _, traj = rollout
+    ctrl = 0.1 * np.sum(traj["action"].astype(np.float64) ** 2, axis=-1)
+    turned = traj["rooty_after"].astype(np.float64) - traj["rooty_before"]
+    np.testing.assert_allclose(traj["reward"], -turned / flip.dt - ctrl, atol=2e-4)
+    # the steps chain, so the episode's rotation terms telescope to its net rotation
+    np.testing.assert_allclose(traj["rooty_before"][1:], traj["rooty_after"][:-1])
+    net = -(traj["rooty_after"][-1].astype(np.float64) - traj["rooty_before"][0]) / flip.dt
+    np.testing.assert_allclose((traj["reward"] + ctrl).sum(0), net, rtol=1e-4, atol=2e-2)
+    np.testing.assert_allclose(traj["backflip_angle"], -traj["rooty_after"])
+    # under random actions the sampled velocity misses the step's mean rate by a lot
+    sampled = -traj["rooty_velocity_after"]
+    gap = np.abs(sampled - (-turned / flip.dt))
+    print(
+        f"\n[halfcheetah_flip] end-of-step rooty velocity against the step's rotation rate on "
+        f"{gap.size} random-action steps: |gap| mean {gap.mean():.3f}, max {gap.max():.3f}; "
+        f"|rate| mean {np.abs(turned / flip.dt).mean():.3f}"
+    )
+    assert gap.mean() > 0.05
 
 
 def test_flip_sign_from_model(flip):
