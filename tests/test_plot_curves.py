@@ -1268,3 +1268,65 @@ def test_readme_options_table_names_real_fields_with_their_defaults():
             assert str(value).lower() == stated, (field, value, stated)
     changed = override(config, ["compact_widths=every", "sac.critic_input=shared"])
     assert (changed.compact_widths, changed.sac.critic_input) == ("every", "shared")
+
+
+BM_RUNS = "benchmarks/runs/cpu_session_bm"
+
+
+def _evals(path: str) -> dict[int, list[float]]:
+    run, _ = _committed_run(path)
+    with open(os.path.join(run, "metrics.jsonl")) as f:
+        records = [json.loads(line) for line in f]
+    return {
+        r["env_steps"]: [round(x, 1) for x in r["eval/return_mean"]]
+        for r in records
+        if r.get("eval/return_mean") and r["eval/return_mean"][0] is not None
+    }
+
+
+def test_session_bm_halfcheetah_runs_give_the_quoted_figures():
+    """RESULTS.md, "The backflip HalfCheetah at CPU scale" (session BM): the mid-size flip runs
+    (the first with the end-of-step velocity reward, to 40k; the second with the rotation over
+    the step, to 20k) and the small preset on HalfCheetah's running task."""
+    mid = ["num_sac_updates=20", "ensemble.hidden_sizes=[200,200,200]", "sac.batch_size=256"]
+    for name, steps, extra in [
+        ("flip_mid_s0_40k", 40_000, mid),
+        ("flip_fd_mid_s0_20k", 20_000, mid),
+        ("run_ne25_s01", 15_000, []),
+    ]:
+        _, config = _committed_run(f"{BM_RUNS}/{name}")
+        env = "halfcheetah" if name.startswith("run") else "halfcheetah_flip"
+        quoted = override(
+            preset("hopper-cpu-quick"),
+            [
+                f"env={env}",
+                "num_envs=25",
+                "sac.target_entropy=-3",
+                "rollout_schedule=[1,4,1,1]",
+                f"total_steps={steps}",
+                *extra,
+                *(["sac.hidden_sizes=[256,256]", "rollout_batch_size=10000"] if extra else []),
+                *(["ensemble.max_epochs=50"] if extra else []),
+            ],
+        )
+        for field in ("env", "num_envs", "num_sac_updates", "rollout_batch_size", "total_steps"):
+            assert config[field] == getattr(quoted, field), (name, field)
+        assert tuple(config["rollout_schedule"]) == quoted.rollout_schedule
+        assert tuple(config["ensemble"]["hidden_sizes"]) == quoted.ensemble.hidden_sizes
+    old, new, run = (
+        _evals(f"{BM_RUNS}/{n}") for n in ("flip_mid_s0_40k", "flip_fd_mid_s0_20k", "run_ne25_s01")
+    )
+    at = (500, 5000, 10000, 15000, 20000)
+    assert [old[s][0] for s in (*at, 30000, 40000)] == [
+        -454.5,
+        -163.7,
+        -142.3,
+        3.1,
+        -25.8,
+        7.9,
+        40.4,
+    ]
+    assert max(v[0] for v in old.values()) == 57.3
+    assert [new[s][0] for s in at] == [-460.0, -260.0, -281.0, -41.3, -29.1]
+    assert max(v[0] for v in new.values()) == -5.5
+    assert run[15000] == [831.5, -423.6] and run[500] == [-150.9, -42.9]
