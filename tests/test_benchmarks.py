@@ -1959,7 +1959,7 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
     from scripts import train
 
     commands = _still_to_run_commands()
-    assert len(commands) == 2, commands
+    assert len(commands) == 3, commands
     configs = []
     for command in commands:
         words = shlex.split(command)
@@ -1969,7 +1969,11 @@ def test_still_to_run_train_commands_resolve_to_valid_configs():
         config, _, seeds, _ = train._resolve_config(train.build_parser().parse_args(args))
         assert config.physics == env["EXPECT_PHYSICS"], command
         configs.append((seeds, config))
-    (eight_seeds, eight_125k), (bf16_seeds, bf16_125k) = configs
+    (eight_seeds, eight_125k), (bf16_seeds, bf16_125k), (flip_seeds, flip) = configs
+    # step 5: the flip preset at its own model size, with 50 envs and a shorter run
+    assert flip_seeds == [0] and flip.env == "halfcheetah_flip" and flip.num_envs == 50
+    assert flip.total_steps == 60_000 and flip.ensemble == preset("halfcheetah_flip").ensemble
+    assert flip.num_sac_updates == 40 and flip.rollout_schedule == (20, 100, 1, 1)
     # step 1: session BI's 8-seed run to 50k (seeds 0-7, today's defaults) at full length
     assert eight_seeds == list(range(8)) and eight_125k.total_steps == 125_000
     raw, bi = _committed_config("hopper_vec50_8seeds_50k_compact_h100_session_bi")
