@@ -2348,7 +2348,11 @@ def test_cube_mbpo_vs_sac_tests_both_learners_at_the_same_env_steps(tmp_path):
     out = tmp_path / "cube.json"
     module = _load("cube_mbpo_vs_sac")
     argv = ["--seeds", "0", "1", "--steps", "1500", "--eval-episodes", "3", "--sac-updates", "1"]
-    assert module.main([*argv, "--set", "rollout_batch_size=500", "--out", str(out)]) == 0
+    # MBPO at 2 updates a step, not the CPU settings' 10: its learning epoch took 43.5 s of the
+    # test's 120 at 10 and takes 7.4 s at 2 (warm cache, 2-core CPU); SAC ignores the count
+    small = ["rollout_batch_size=500", "num_sac_updates=2"]
+    sets = [a for kv in small for a in ("--set", kv)]
+    assert module.main([*argv, *sets, "--out", str(out)]) == 0
     got = json.loads(out.read_text())
     rows = got["rows"]
     # the first 1,000 steps explore at random; each learner is tested once, after 1,500
@@ -2358,7 +2362,7 @@ def test_cube_mbpo_vs_sac_tests_both_learners_at_the_same_env_steps(tmp_path):
         for c, n in zip(r["capture_rate"], r["steps_to_capture"], strict=True):
             assert (c == 0) == (n is None)  # no capture, no time to it
             assert n is None or 1 <= n < 500
-    assert got["settings"]["set"] == ["rollout_batch_size=500"]
+    assert got["settings"]["set"] == small
     # --no-mbpo (the card's second call): the same SAC run, test for test
     again = tmp_path / "sac.json"
     assert module.main([*argv, "--no-mbpo", "--out", str(again)]) == 0
