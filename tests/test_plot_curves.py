@@ -1287,11 +1287,12 @@ def _evals(path: str) -> dict[int, list[float]]:
 def test_session_bm_halfcheetah_runs_give_the_quoted_figures():
     """RESULTS.md, "The backflip HalfCheetah at CPU scale" (session BM): the mid-size flip runs
     (the first with the end-of-step velocity reward, to 40k; the second with the rotation over
-    the step, to 20k) and the small preset on HalfCheetah's running task."""
+    the step, to 20k and again to 40k) and the small preset on HalfCheetah's running task."""
     mid = ["num_sac_updates=20", "ensemble.hidden_sizes=[200,200,200]", "sac.batch_size=256"]
     for name, steps, extra in [
         ("flip_mid_s0_40k", 40_000, mid),
         ("flip_fd_mid_s0_20k", 20_000, mid),
+        ("flip_fd_mid_s0_40k", 40_000, mid),
         ("run_ne25_s01", 15_000, []),
     ]:
         _, config = _committed_run(f"{BM_RUNS}/{name}")
@@ -1329,4 +1330,16 @@ def test_session_bm_halfcheetah_runs_give_the_quoted_figures():
     assert max(v[0] for v in old.values()) == 57.3
     assert [new[s][0] for s in at] == [-460.0, -260.0, -281.0, -41.3, -29.1]
     assert max(v[0] for v in new.values()) == -5.5
+    # the rerun to 40k repeats the 20k run's 40 evaluations exactly (D_env twice the capacity)
+    exact = []
+    for name in ("flip_fd_mid_s0_20k", "flip_fd_mid_s0_40k"):
+        with open(os.path.join(_committed_run(f"{BM_RUNS}/{name}")[0], "metrics.jsonl")) as f:
+            rows = [json.loads(line) for line in f]
+        exact.append(
+            {r["env_steps"]: r["eval/return_mean"] for r in rows if "eval/return_mean" in r}
+        )
+    assert len(exact[0]) == 40 and all(exact[1][s] == v for s, v in exact[0].items())
+    longer = _evals(f"{BM_RUNS}/flip_fd_mid_s0_40k")
+    assert [longer[s][0] for s in (25000, 30000, 35000, 40000)] == [-25.9, -4.4, -5.1, -5.9]
+    assert max(v[0] for v in longer.values()) == -3.2 and longer[27000] == [-3.2]
     assert run[15000] == [831.5, -423.6] and run[500] == [-150.9, -42.9]
