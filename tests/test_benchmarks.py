@@ -19,7 +19,7 @@ import jax
 import numpy as np
 import pytest
 
-from mbpo_jax.config import preset
+from mbpo_jax.config import override, preset
 
 ROOT = Path(__file__).resolve().parents[1]
 GPU_RUN = ROOT / "benchmarks" / "gpu_run.sh"
@@ -2485,3 +2485,51 @@ def test_committed_cpu_cube_env_reward_run_of_session_bl_gives_the_quoted_figure
     assert [at(env, 3500)[0], at(env, 7000)[0]] == [53, 57]
     assert all(captured(r) == 80 for r in env if r["env_steps"] >= 7500)
     assert round(env[-1]["seconds"], 1) == 549.9
+
+
+def test_flip_episodes_reads_the_rotation_off_the_recorded_angles(tmp_path, capsys):
+    from tests.test_evaluate_cli import SEEDS, _save_run
+
+    module = _load("flip_episodes")
+    cfg = override(preset("hopper-cpu-quick"), ["env=halfcheetah_flip", "episode_length=12"])
+    run = tmp_path / "flip"
+    _save_run(run, cfg.validate(), (2,))
+    out = tmp_path / "eps.json"
+    assert module.main([str(run), "--episodes", "2", "--seed", "7", "--out", str(out)]) == 0
+    got = json.loads(out.read_text())
+    assert (got["seed"], got["checkpoint_epoch"], len(got["episodes"])) == (7, 2, 2)
+    for r in got["episodes"]:
+        assert r["length"] == 12 and r["rooty_min"] <= r["rooty_max"]
+        # -sign * rotation / dt with sign -1 and dt 0.05, and the rest of the return is the
+        # control cost, never positive
+        assert r["rotation_return"] == pytest.approx(-r["net_rotation"] / 0.05, rel=1e-6)
+        assert r["backflips"] == pytest.approx(-r["net_rotation"] / (2 * np.pi), rel=1e-6)
+        assert r["return"] <= r["rotation_return"] + 1e-4
+    assert got["episodes"][0] != got["episodes"][1]  # the episodes' own keys
+    # a run of another env, and a seed the run lacks, are refused by name
+    other = tmp_path / "pm"
+    _save_run(other, preset("point_mass").validate(), (1,))
+    assert module.main([str(other)]) == 2
+    assert "a run of point_mass, not halfcheetah_flip" in capsys.readouterr().err
+    assert module.main([str(run), "--seed", "3"]) == 2
+    assert f"--seed 3 is not one of the run's seeds {SEEDS}" in capsys.readouterr().err
+
+
+def test_session_bm_flip_policy_at_40k_turns_nowhere():
+    """RESULTS.md, "The backflip HalfCheetah at CPU scale": the 40k policy's three episodes."""
+    got = json.loads(
+        (
+            ROOT
+            / "benchmarks"
+            / "runs"
+            / "cpu_session_bm"
+            / "flip_fd_mid_s0_40k"
+            / "episodes_40k.json"
+        ).read_text()
+    )
+    eps = got["episodes"]
+    assert got["env_steps"] == 40000 and [round(r["return"], 1) for r in eps] == [-4.2, -8.0, -8.0]
+    assert round(min(r["rooty_min"] for r in eps), 2) == -0.11
+    assert round(max(r["rooty_max"] for r in eps), 2) == 0.09
+    assert [round(r["net_rotation"], 2) for r in eps] == [-0.08, 0.11, 0.11]
+    assert [round(r["rotation_return"], 1) for r in eps] == [1.7, -2.2, -2.1]
